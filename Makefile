@@ -1,0 +1,40 @@
+# proteus-edge: every target bootstraps what it needs on a fresh machine.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+EXTRAS := train,sim,mavlink,test
+PYTEST_ARGS ?=
+
+.PHONY: venv test test-py test-c demo bench clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[$(EXTRAS)]'
+	@touch $@
+
+test: test-c test-py
+
+test-py: venv
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# The portable C decoder of the firmware bridge, built with warnings as errors and sanitizers.
+test-c:
+	@if [ -f firmware_bridge/c/CMakeLists.txt ]; then \
+	  cmake -S firmware_bridge/c -B build/firmware_bridge -G Ninja -DCMAKE_BUILD_TYPE=Debug >/dev/null && \
+	  cmake --build build/firmware_bridge && \
+	  ctest --test-dir build/firmware_bridge --output-on-failure; \
+	fi
+
+demo: venv
+	$(BIN)/proteus-edge sim --preset demo --seed 7 --out demo-out/vessel --json demo-out/sim-report.json
+
+bench: venv
+	@mkdir -p bench/results
+	@for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b --json bench/results/$$(basename $$b .py).json || exit 1; done
+
+clean:
+	rm -rf build .pytest_cache

@@ -1,0 +1,1 @@
+"""Camera and ship-frame geometry: panorama crops, intrinsics, deck table, normalization."""

@@ -1,0 +1,1 @@
+"""Flashing bundles to robots: atomic, verified, with rollback."""

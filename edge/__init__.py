@@ -1,0 +1,1 @@
+"""The on-device runtime. It never imports torch."""

@@ -1,0 +1,1 @@
+"""Training-time PyTorch models: stage-1 VPR, stage-2 regressor, training and evaluation."""

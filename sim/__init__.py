@@ -1,0 +1,1 @@
+"""The synthetic vessel: procedural multi-deck ship, rendered panoramas, XHZ layout and MCAP."""

@@ -73,8 +73,12 @@ class CropSpec:
         return focal_from_hfov(self.width, self.hfov_deg)
 
     def intrinsics(self) -> np.ndarray:
+        """OpenCV camera matrix of the crop. OpenCV puts pixel centres at integer coordinates,
+        so the image centre (the principal point) is at ((w - 1) / 2, (h - 1) / 2): this K
+        with cv2.projectPoints gives exactly `project()`'s pixels."""
         f = self.focal
-        return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
+        return np.array([[f, 0.0, (self.width - 1) / 2.0], [0.0, f, (self.height - 1) / 2.0],
+                         [0.0, 0.0, 1.0]])
 
     def camera_rays(self) -> np.ndarray:
         """Body-frame unit rays through every crop pixel centre: [h, w, 3]."""
@@ -105,6 +109,9 @@ def crop_maps(spec: CropSpec, pano_width: int, pano_height: int) -> tuple[np.nda
 
     u, v = ray_to_pano_pixel(spec.camera_rays(), pano_width, pano_height)
     u = np.mod(u + 0.5, pano_width) - 0.5          # wrap across the seam
+    # BORDER_WRAP is right across the azimuth seam but wrong at the poles (it would blend the
+    # zenith row with the nadir row): rays within half a pixel of a pole take the pole row.
+    v = np.clip(v, 0.0, pano_height - 1.0)
     return cv2.convertMaps(u.astype(np.float32), v.astype(np.float32), cv2.CV_16SC2)
 
 

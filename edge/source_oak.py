@@ -1,0 +1,95 @@
+"""Luxonis OAK cameras through depthai (the optional `[oak]` extra).
+
+`oak:` opens the first attached device, `oak:<device-id>` (MxId or name) a given one. depthai is
+imported only here, and the attached devices are probed first: a bare `dai.Pipeline()` with no
+device waits ~10 s and then raises, which is no way to tell a user that nothing is plugged in.
+"""
+from __future__ import annotations
+
+import time
+from typing import Iterator
+
+from proteus_edge.edge.sources import Frame, FrameSource
+from proteus_edge.errors import UserError
+
+PREVIEW_SIZE = (1280, 720)
+
+
+def _import_depthai():
+    try:
+        import depthai as dai  # noqa: PLC0415 - optional extra
+    except ImportError:
+        raise UserError("oak: sources need depthai, which is not installed: "
+                        "pip install proteus-edge[oak]") from None
+    return dai
+
+
+def _device_id(info) -> str:
+    for attr in ("getDeviceId", "getMxId"):
+        if hasattr(info, attr):
+            return str(getattr(info, attr)())
+    return str(getattr(info, "mxid", getattr(info, "name", "?")))
+
+
+class OakSource(FrameSource):
+    name = "oak"
+    live = True
+
+    def __init__(self, spec: str, **kwargs):
+        super().__init__(spec, **kwargs)
+        dai = _import_depthai()
+        wanted = spec[len("oak:"):] if spec.startswith("oak:") else ""
+        available = list(dai.Device.getAllAvailableDevices())
+        if not available:
+            raise UserError("oak: no OAK device is attached (check the USB cable and "
+                            "`lsusb | grep 03e7`)")
+        chosen = available[0]
+        if wanted:
+            matches = [d for d in available
+                       if _device_id(d) == wanted or getattr(d, "name", None) == wanted]
+            if not matches:
+                ids = ", ".join(_device_id(d) for d in available)
+                raise UserError(f"oak:{wanted}: no such device attached (attached: {ids})")
+            chosen = matches[0]
+        self.dai = dai
+        self.device_info = chosen
+        self.device = None
+        self.queue = None
+
+    def _start(self) -> None:
+        dai = self.dai
+        pipeline = dai.Pipeline()
+        cam = pipeline.create(dai.node.ColorCamera)
+        cam.setPreviewSize(*PREVIEW_SIZE)
+        cam.setInterleaved(False)
+        cam.setColorOrder(dai.ColorCameraProperties.ColorOrder.BGR)
+        out = pipeline.create(dai.node.XLinkOut)
+        out.setStreamName("rgb")
+        cam.preview.link(out.input)
+        self.device = dai.Device(pipeline, self.device_info)
+        self.queue = self.device.getOutputQueue("rgb", maxSize=1, blocking=False)
+
+    def _frames(self) -> Iterator[Frame]:
+        self._start()
+        index = 0
+        while not self._closed:
+            packet = self.queue.tryGet()
+            if packet is None:
+                time.sleep(0.005)
+                continue
+            image = packet.getCvFrame()
+            if image is None:
+                self.failed(f"oak frame {index}", "empty frame")
+                continue
+            yield Frame(time.monotonic_ns(), image, "perspective", None, None,
+                        source_id=f"oak#{index}")
+            index += 1
+
+    def close(self) -> None:
+        super().close()
+        if self.device is not None:
+            self.device.close()
+
+
+def create(spec: str, speed=1.0, min_pano_width=None) -> OakSource:
+    return OakSource(spec, speed=speed, min_pano_width=min_pano_width)

@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 EXTRAS := train,sim,mavlink,test
 PYTEST_ARGS ?=
 
-.PHONY: venv test test-py test-c demo bench clean
+.PHONY: venv sysdeps test test-py test-c demo bench clean
 
 venv: $(STAMP)
 
@@ -16,7 +16,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[$(EXTRAS)]'
 	@touch $@
 
-test: test-c test-py
+# Debian packages the tests use for real: sshd + rsync (flashing over SSH), cmake + ninja (C).
+SYSDEPS := sshd:openssh-server rsync:rsync cmake:cmake ninja:ninja-build
+sysdeps:
+	@missing=""; for d in $(SYSDEPS); do cmd=$${d%%:*}; pkg=$${d#*:}; \
+	  command -v $$cmd >/dev/null 2>&1 || [ -x /usr/sbin/$$cmd ] || missing="$$missing $$pkg"; done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then echo "installing:$$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+	  else echo "missing system packages:$$missing (run: sudo apt-get install$$missing)"; exit 1; fi; \
+	fi
+
+test: sysdeps test-c test-py
 
 test-py: venv
 	$(BIN)/python -m pytest $(PYTEST_ARGS)

@@ -1,0 +1,68 @@
+"""`proteus-edge flash`: install a bundle on a robot (local root or over SSH)."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from proteus_edge.report import write_json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("flash", help="install a bundle atomically, verified, with rollback",
+                       description="Install BUNDLE into <root>/opt/proteus-edge/releases/<id>, "
+                                   "verify it, switch `current` atomically, run the health "
+                                   "check and roll back by itself when it fails.")
+    p.add_argument("bundle", nargs="?", type=Path, help="bundle directory or .tar")
+    p.add_argument("--host", help="user@robot[:port]: flash over SSH")
+    p.add_argument("--root", default=None,
+                   help="install root (default /; with --host, the root on the robot)")
+    p.add_argument("--key", type=Path, help="ed25519 public key the bundle must be signed with")
+    p.add_argument("--keep", type=int, default=3, help="releases to keep (default 3)")
+    p.add_argument("--rollback", action="store_true", help="return to the previous release")
+    p.add_argument("--no-health-check", action="store_true",
+                   help="skip `proteus-edge selftest` after switching")
+    p.add_argument("--remote-cmd", default="proteus-edge",
+                   help="proteus-edge command on the robot (with --host)")
+    p.add_argument("--ssh-option", action="append", default=[], metavar="OPT",
+                   help="extra ssh -o option, repeatable (with --host)")
+    p.add_argument("--json", help="write a JSON report to PATH ('-' for stdout)")
+    p.set_defaults(func=run_flash)
+
+
+def _emit(args, report: dict) -> None:
+    if args.json == "-":
+        print(json.dumps(report, indent=2))
+    else:
+        write_json(args.json, report)
+
+
+def run_flash(args) -> int:
+    from proteus_edge.deploy import flash as fl
+    from proteus_edge.errors import UserError
+
+    if not args.rollback and args.bundle is None:
+        raise UserError("give a BUNDLE to flash, or --rollback")
+    log = (lambda s: print(s, file=sys.stderr))
+    try:
+        if args.host:
+            from proteus_edge.deploy.remote import flash_remote
+
+            report = flash_remote(args.bundle, args.host, args.root or "/", args.key, args.keep,
+                                  args.rollback, args.remote_cmd,
+                                  [o for opt in args.ssh_option for o in ("-o", opt)],
+                                  health_check=not args.no_health_check)
+        elif args.rollback:
+            report = fl.rollback(Path(args.root or "/"))
+        else:
+            report = fl.flash(args.bundle, Path(args.root or "/"), key=args.key, keep=args.keep,
+                              health_check=None if args.no_health_check
+                              else fl.default_health_check, log=log)
+    except fl.FlashRolledBack as exc:
+        _emit(args, exc.report)
+        raise
+    _emit(args, report)
+    if args.json != "-":
+        print(f"current release: {report['current']}"
+              + (f" (was {report['previous']})" if report.get("previous") else ""))
+    return 0

@@ -1,0 +1,13 @@
+# Fails unless the freestanding object's undefined symbols are a subset of memcpy/memset/memmove.
+execute_process(COMMAND ${NM} -u ${OBJECTS} OUTPUT_VARIABLE out RESULT_VARIABLE rc)
+if(NOT rc EQUAL 0)
+  message(FATAL_ERROR "nm failed on ${OBJECTS}")
+endif()
+string(REGEX MATCHALL "U [A-Za-z0-9_]+" undefined "${out}")
+foreach(sym ${undefined})
+  string(REPLACE "U " "" sym "${sym}")
+  if(NOT sym MATCHES "^(memcpy|memset|memmove)$")
+    message(FATAL_ERROR "the library needs ${sym}: only <string.h> memcpy/memset are allowed")
+  endif()
+endforeach()
+message(STATUS "undefined symbols: ${undefined}")

@@ -1,0 +1,79 @@
+"""`proteus-edge train` and `proteus-edge eval` (torch is imported inside the handlers)."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub) -> None:
+    p = sub.add_parser("train", help="train stage 1 (pre/tra) and stage 2 on an XHZ-layout dataset",
+                       description="Fine-tune stage 1 (or keep it pre-trained) and train the "
+                                   "stage-2 regressor, writing a models folder for eval/export.")
+    p.add_argument("--data", required=True, help="sim output (with survey/) or an XHZ root")
+    p.add_argument("--out", required=True, help="models folder to write (M)")
+    p.add_argument("--stage", choices=("1", "2", "all"), default="all")
+    p.add_argument("--backbone", default="efficientnet_lite0",
+                   help="registry name (efficientnet_lite0, dinov2_vits14, dinov2_vitb14) or a timm name")
+    p.add_argument("--weights", help="backbone weights file (state dict of the timm model)")
+    p.add_argument("--aggregator", choices=("gem", "netvlad"), default="gem")
+    p.add_argument("--mode", choices=("pre", "tra"), default="tra",
+                   help="pre: pretrained backbone as it is; tra: fine-tuned on the survey")
+    p.add_argument("--input-size", type=int, help="square input size (default: the backbone's)")
+    p.add_argument("--s1-epochs", type=int, help="stage-1 fine-tuning epochs (default 3)")
+    p.add_argument("--s1-anchors", type=int, help="stage-1 anchors per epoch (default 2000)")
+    p.add_argument("--trainable-blocks", type=int,
+                   help="CNN blocks fine-tuned besides conv_head (default 0; the rest is cached)")
+    p.add_argument("--epochs", type=int, help="stage-2 epochs (CPU default 12)")
+    p.add_argument("--lr", type=float, help="stage-2 learning rate (CPU default 3e-4; paper 2e-5)")
+    p.add_argument("--paper-schedule", action="store_true",
+                   help="stage 2 with the paper's 300 epochs, lr 2e-5, 30 warm-up epochs")
+    p.add_argument("--ablate", choices=("geo", "loc", "azi"), help="paper's ablation variants")
+    p.add_argument("--r1-source", choices=("tuple", "retrieval", "mixed"),
+                   help="stage-2 training r1: the paper's 4-frame tuple, real stage-1 top-K "
+                        "(default) or both")
+    p.add_argument("--history-noise", type=float,
+                   help="std (m) of noise on the previous-frame positions in training (default 0)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache", default=".cache/model", help="folder for cached frozen activations")
+    p.add_argument("--json", help="write the training report here")
+    p.set_defaults(func=_train)
+
+    e = sub.add_parser("eval", help="evaluate models by the paper's protocol and device-like ones")
+    e.add_argument("--data", required=True)
+    e.add_argument("--models", required=True, nargs="+",
+                   help="models folder(s); the first is the main result, the others add table "
+                        "rows (e.g. ablations)")
+    e.add_argument("--protocol", choices=("xhz", "closed-loop", "separate-run"), default="xhz")
+    e.add_argument("--cache", default=".cache/model")
+    e.add_argument("--json", help="write the evaluation report here")
+    e.set_defaults(func=_eval)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from proteus_edge.model.train import main
+
+    s1 = {"backbone": args.backbone, "aggregator": args.aggregator, "mode": args.mode,
+          "seed": args.seed}
+    for key, val in (("input_size", args.input_size), ("epochs", args.s1_epochs),
+                     ("anchors_per_epoch", args.s1_anchors),
+                     ("trainable_blocks", args.trainable_blocks)):
+        if val is not None:
+            s1[key] = val
+    s2 = {"ablate": args.ablate, "seed": args.seed}
+    for key, val in (("epochs", args.epochs), ("lr", args.lr), ("r1_source", args.r1_source),
+                     ("history_noise", args.history_noise)):
+        if val is not None:
+            s2[key] = val
+    report = main(args.data, args.out, args.stage, s1, s2, args.weights, args.cache, args.json,
+                  args.paper_schedule)
+    print(f"models written to {args.out} in {report['total_s']} s")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from proteus_edge.model.evaluate import evaluate_many
+    from proteus_edge.report import write_json
+
+    report = evaluate_many(args.data, args.models, args.protocol, args.cache)
+    print(report["markdown"])
+    write_json(args.json, report)
+    return 0

@@ -1,0 +1,137 @@
+"""Running stage 1 over many crops, with the frozen part of the backbone cached on disk.
+
+Stage 1 is split at a block boundary: `frozen(x)` (stem + early blocks, never trained) and
+`tail(a)` (the last blocks + heads, trained in `tra` mode). Frozen activations of every crop are
+computed once and cached (float16) under the cache folder, keyed by the dataset's labels, the
+backbone weights and the split point, so fine-tuning epochs, stage-2 features and evaluation run
+only the cheap tail. `descriptors_features(...)` from the cache equals the full module's forward
+on the same images (tested), so results do not depend on whether the cache was used.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from proteus_edge.calib.equirect import CropSpec
+from proteus_edge.model.crops_torch import augment, crop_batch
+from proteus_edge.model.data import CropTable, load_pano, load_view, to_tensor
+from proteus_edge.model.stage1 import Stage1Model
+from proteus_edge.report import progress
+
+DEFAULT_CACHE = Path(".cache") / "model"
+
+
+class SplitStage1:
+    """Stage-1 model viewed as frozen part + trainable tail (sharing the model's parameters)."""
+
+    def __init__(self, model: Stage1Model, trainable_blocks: int = 0):
+        self.model = model
+        self.trainable_blocks = int(trainable_blocks)
+        if model.kind == "cnn":
+            frozen, tail = model.backbone.split_cnn(trainable_blocks)
+        else:   # ViTs: the whole encoder is frozen, only the aggregator trains
+            frozen, tail = model.backbone, nn.Identity()
+        self.frozen, self.tail = frozen, tail
+
+    def tag(self) -> str:
+        return f"{self.model.spec.name}-{self.model.kind}-tb{self.trainable_blocks}"
+
+    @torch.no_grad()
+    def frozen_acts(self, images01: torch.Tensor) -> torch.Tensor:
+        x = (images01 - self.model.mean) / self.model.std
+        self.frozen.eval()
+        return self.frozen(x)
+
+    def from_acts(self, acts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.heads(self.tail(acts.float()))
+
+    def trainable_parameters(self):
+        return list(self.tail.parameters()) + list(self.model.aggregator.parameters())
+
+
+def _dataset_key(table: CropTable, ds) -> str:
+    h = hashlib.sha1()
+    h.update(str(Path(ds.root).resolve()).encode())
+    for scene in ds.scenes.values():
+        st = (scene.root / "labels.csv").stat()
+        h.update(f"{scene.scene_id}:{st.st_size}:{st.st_mtime_ns}".encode())
+    h.update(json.dumps([(v.frame.key, v.yaw) for v in table.views]).encode())
+    return h.hexdigest()[:16]
+
+
+def cached_activations(split: SplitStage1, ds, table: CropTable, size: int,
+                       cache_dir: str | Path | None = DEFAULT_CACHE, augmented: bool = False,
+                       seed: int = 0, batch: int = 32, yaw_jitter: float = 10.0,
+                       description: str = "") -> torch.Tensor:
+    """Frozen activations (float16) of every row of `table`. `augmented`: the crop is cut from
+    the panorama at a jittered yaw (kornia remap, calib/ maps) and photometrically augmented."""
+    path = None
+    if cache_dir is not None:
+        key = hashlib.sha1(json.dumps([_dataset_key(table, ds), split.tag(),
+                                       split.model.backbone.weights_source, size,
+                                       augmented, seed, yaw_jitter]).encode()).hexdigest()[:20]
+        path = Path(cache_dir) / f"acts-{key}.pt"
+        if path.is_file():
+            return torch.load(path, map_location="cpu", weights_only=True)
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    chunks = []
+    starts = range(0, len(table), batch)
+    desc = description or ("caching augmented activations" if augmented else "caching activations")
+    for s in progress(starts, total=len(starts), description=desc):
+        views = table.views[s:s + batch]
+        if augmented:
+            images = augmented_crops(ds, views, size, rng, yaw_jitter)
+        else:
+            images = to_tensor([load_view(ds, v, size) for v in views])
+        chunks.append(split.frozen_acts(images).half())
+    acts = torch.cat(chunks)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save(acts, tmp)
+        os.replace(tmp, path)
+    return acts
+
+
+def augmented_crops(ds, views, size: int, rng: np.random.Generator, yaw_jitter: float):
+    panos = [load_pano(ds, v) for v in views]
+    if all(p is not None for p in panos) and len({p.shape for p in panos}) == 1:
+        specs = [CropSpec(float(v.yaw + rng.uniform(-yaw_jitter, yaw_jitter)), 0.0, 120.0,
+                          size, size) for v in views]
+        images = crop_batch(to_tensor(panos), specs)
+    else:   # crops only (e.g. a dataset without panoramas)
+        images = to_tensor([load_view(ds, v, size) for v in views])
+    return augment(images)
+
+
+@torch.no_grad()
+def descriptors_features(split: SplitStage1, acts: torch.Tensor, batch: int = 256
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    split.model.eval()
+    d, f = [], []
+    for s in range(0, len(acts), batch):
+        dd, ff = split.from_acts(acts[s:s + batch])
+        d.append(dd.numpy())
+        f.append(ff.numpy())
+    return np.concatenate(d).astype(np.float32), np.concatenate(f).astype(np.float32)
+
+
+@torch.no_grad()
+def encode_images(model: Stage1Model, ds, table: CropTable, size: int, batch: int = 32,
+                  description: str = "stage 1") -> tuple[np.ndarray, np.ndarray]:
+    """Full stage-1 forward (no cache) over every row of `table`."""
+    model.eval()
+    d, f = [], []
+    starts = range(0, len(table), batch)
+    for s in progress(starts, total=len(starts), description=description):
+        dd, ff = model(to_tensor([load_view(ds, v, size) for v in table.views[s:s + batch]]))
+        d.append(dd.numpy())
+        f.append(ff.numpy())
+    return np.concatenate(d), np.concatenate(f)

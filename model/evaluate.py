@@ -1,0 +1,168 @@
+"""`proteus-edge eval`: the paper's protocol and the device-like ones, with honest baselines.
+
+Protocols (queries are yaw-0 crops; r2, r3 are the query's two previous frames):
+- `xhz` (paper): survey test split; database = the other yaws of test + every crop of
+  train/val; previous-frame positions are ground truth.
+- `closed-loop`: same queries and database, but each test segment is walked in order and the
+  previous-frame positions are the system's own estimates; before two estimates exist the
+  output is the stage-1 position (coarse), as on the device.
+- `separate-run`: database = every survey crop; queries = the frames of each inspection run
+  (DIR/runs/<run>/…), closed loop as above.
+Reported beside stage 1 and stage 2 under every protocol: constant-velocity extrapolation
+from the same two previous positions the network gets (no image), and p_init (the
+similarity-weighted centroid). Closed-loop protocols also report error over time (first vs last
+quarter of every sequence). Metric code is torch-free (model.metrics).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from proteus_edge.calib.ship import CoordNorm
+from proteus_edge.errors import UserError
+from proteus_edge.model import metrics
+from proteus_edge.model.data import crop_table, load_survey, run_roots
+from proteus_edge.model.encode import DEFAULT_CACHE
+from proteus_edge.model.stage1 import read_stage1_config
+from proteus_edge.model.stage2 import load_stage2, read_stage2_config
+from proteus_edge.model.train import survey_features
+from proteus_edge.model.train_stage2 import history_rows
+from proteus_edge.xhz import XHZDataset
+
+PROTOCOLS = ("xhz", "closed-loop", "separate-run")
+
+
+class Stage2Runner:
+    """Stage 2 in metres: takes metre positions, normalizes with M's CoordNorm, denormalizes."""
+
+    def __init__(self, models_dir):
+        self.model = load_stage2(models_dir)
+        self.cfg = read_stage2_config(models_dir)
+        self.norm = CoordNorm.from_dict(self.cfg["coord_norm"])
+
+    @torch.no_grad()
+    def __call__(self, fq, fr, pr_m, az, batch: int = 512):
+        pos, pin, ws = [], [], []
+        for s in range(0, len(fq), batch):
+            t = lambda a: torch.as_tensor(np.asarray(a[s:s + batch]), dtype=torch.float32)
+            p, pi, w = self.model(t(fq), t(fr), t(self.norm.normalize(pr_m)), t(az))
+            pos.append(p.numpy()), pin.append(pi.numpy()), ws.append(w.numpy())
+        if not pos:
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 3))
+        return (self.norm.denormalize(np.concatenate(pos)),
+                self.norm.denormalize(np.concatenate(pin)), np.concatenate(ws))
+
+
+def _errors(est: dict[str, np.ndarray], gt: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: np.linalg.norm(v - gt, axis=1) for k, v in est.items()}
+
+
+def closed_loop(runner: Stage2Runner, q_feat, seq, order, top1_xy, top1_feat, top1_yaw, q_yaw):
+    """Walk every sequence in order with the system's own estimates as history."""
+    n = len(q_feat)
+    est, pinit, extrap = top1_xy.copy(), top1_xy.copy(), top1_xy.copy()
+    coarse = np.ones(n, bool)
+    seqs = [np.flatnonzero(seq == s)[np.argsort(order[seq == s], kind="stable")]
+            for s in np.unique(seq)]
+    for t in range(2, max(len(s) for s in seqs)):
+        idx = np.array([s[t] for s in seqs if len(s) > t])
+        h1 = np.array([s[t - 1] for s in seqs if len(s) > t])
+        h2 = np.array([s[t - 2] for s in seqs if len(s) > t])
+        fr = np.stack([top1_feat[idx], q_feat[h1], q_feat[h2]], 1)
+        pr = np.stack([top1_xy[idx], est[h1], est[h2]], 1)
+        az = np.stack([q_yaw[idx], top1_yaw[idx], q_yaw[h1], q_yaw[h2]], 1)
+        pos, pin, _ = runner(q_feat[idx], fr, pr, az)
+        est[idx], pinit[idx], extrap[idx] = pos, pin, 2 * est[h1] - est[h2]
+        coarse[idx] = False
+    return est, pinit, extrap, coarse
+
+
+def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE) -> dict:
+    if protocol not in PROTOCOLS:
+        raise UserError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+    ds = load_survey(data)
+    table = crop_table(ds)
+    desc, feats = survey_features(models_dir, ds, table, cache_dir)
+    runner = Stage2Runner(models_dir)
+    s1 = read_stage1_config(models_dir)
+    out = {"protocol": protocol, "models": str(models_dir), "backbone": s1["backbone"],
+           "aggregator": s1["aggregator"], "mode": s1["mode"], "ablate": runner.cfg.get("ablate")}
+
+    if protocol in ("xhz", "closed-loop"):
+        q = np.flatnonzero((table.split == "test") & (table.yaw == 0))
+        db = np.flatnonzero(((table.split == "test") & (table.yaw != 0)) | (table.split != "test"))
+        q_xy, q_feat, q_deck, q_yaw = table.xy[q], feats[q], table.deck[q], table.yaw[q]
+        q_desc, seq, order = desc[q], table.scene[q], table.index[q]
+        db_xy, db_feat, db_yaw, db_desc = table.xy[db], feats[db], table.yaw[db], desc[db]
+    else:
+        runs = run_roots(data)
+        if not runs:
+            raise UserError(f"{data}/runs/ holds no inspection run: separate-run needs one")
+        db = np.arange(len(table))
+        db_xy, db_feat, db_yaw, db_desc = table.xy, feats, table.yaw, desc
+        parts = []
+        for name, root in runs.items():
+            rds = XHZDataset.load(root)
+            rtable = crop_table(rds, yaws=(0,))
+            rdesc, rfeat = survey_features(models_dir, rds, rtable, cache_dir)
+            parts.append((name, rtable, rdesc, rfeat))
+        q_xy = np.concatenate([p[1].xy for p in parts])
+        q_feat = np.concatenate([p[3] for p in parts])
+        q_desc = np.concatenate([p[2] for p in parts])
+        q_deck = np.concatenate([p[1].deck for p in parts])
+        q_yaw = np.concatenate([p[1].yaw for p in parts])
+        seq = np.concatenate([np.char.add(f"{p[0]}/", p[1].scene.astype(str)) for p in parts])
+        order = np.concatenate([p[1].index for p in parts])
+        out["runs"] = list(runs)
+
+    top, sims = metrics.retrieve(q_desc, db_desc, k=5)
+    hit1 = metrics.recall_at(q_xy, db_xy, top, 1)
+    hit5 = metrics.recall_at(q_xy, db_xy, top, 5)
+    t1 = top[:, 0]
+    stage1_xy = db_xy[t1]
+    if protocol == "xhz":
+        p1, p2, _ = history_rows(table)
+        h1, h2 = p1[q], p2[q]
+        ok = (h1 >= 0) & (h2 >= 0)
+        est, pinit, extrap = stage1_xy.copy(), stage1_xy.copy(), stage1_xy.copy()
+        fr = np.stack([db_feat[t1[ok]], feats[h1[ok]], feats[h2[ok]]], 1)
+        pr = np.stack([stage1_xy[ok], table.xy[h1[ok]], table.xy[h2[ok]]], 1)
+        az = np.stack([q_yaw[ok], db_yaw[t1[ok]], table.yaw[h1[ok]], table.yaw[h2[ok]]], 1)
+        est[ok], pinit[ok], _ = runner(q_feat[ok], fr, pr, az)
+        extrap[ok] = 2 * table.xy[h1[ok]] - table.xy[h2[ok]]
+        coarse = ~ok
+    else:
+        est, pinit, extrap, coarse = closed_loop(runner, q_feat, seq, order, stage1_xy,
+                                                 db_feat[t1], db_yaw[t1], q_yaw)
+    errs = _errors({"stage1": stage1_xy, "stage2": est, "extrap": extrap, "pinit": pinit}, q_xy)
+    out |= metrics.summarize(q_deck, hit1, hit5, errs)
+    out["n_coarse"] = int(coarse.sum())
+    if protocol != "xhz":
+        out["over_time"] = {k: metrics.quarter_errors(order, seq, errs[k]) for k in errs}
+    out["_per_query"] = {"deck": q_deck, "seq": seq, "order": order, "err": errs,
+                         "sims": sims, "hit1": hit1}
+    return out
+
+
+def evaluate_many(data, models_dirs: list, protocol: str, cache_dir=DEFAULT_CACHE) -> dict:
+    """The first models folder is the main result; the others (e.g. ablations, other
+    backbones) add rows to the paper-layout tables."""
+    reports = [evaluate(data, m, protocol, cache_dir) for m in models_dirs]
+    main = {k: v for k, v in reports[0].items() if k != "_per_query"}
+    rows = [(r["backbone"] + (f"/{r['aggregator']}" if r["aggregator"] != "gem" else ""),
+             r["mode"], r["decks"]) for r in reports if not r["ablate"]]
+    names = {None: "Full model", "geo": "w/o Geo", "loc": "w/o Loc", "azi": "w/o Azi"}
+    abl = [(names[r["ablate"]], r["decks"]) for r in reports]
+    md = ["## Localization (" + protocol + ")", "", metrics.paper_table(rows, "mean"),
+          metrics.paper_table(rows, "p90")]
+    if any(r["ablate"] for r in reports):
+        md += ["## Ablation", "", metrics.ablation_table(abl, "p90"),
+               metrics.ablation_table(abl, "mean")]
+    main["markdown"] = "\n".join(md)
+    if len(reports) > 1:
+        main["others"] = [{k: v for k, v in r.items() if k not in ("_per_query",)}
+                          for r in reports[1:]]
+    return main

@@ -1,0 +1,147 @@
+"""The paper's evaluation metrics, torch-free (numpy only) so export/ can score ONNX models with
+the same code.
+
+- Retrieval: maximum cosine similarity (descriptors are L2-normalized, so a dot product), top-K.
+- R@1 / R@5 (%): a query is a hit when one of its top-K references lies within 0.5 m (2D).
+- Errors (m): stage 1 (retrieved coordinates as the estimate), stage 2, and the baselines
+  (constant-velocity extrapolation, similarity-weighted centroid p_init), each as mean and
+  90 % quantile, per deck and averaged over decks.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+POSITIVE_RADIUS_M = 0.5
+DECKS = ("L0", "L1", "L2", "L3")
+ERROR_KEYS = ("stage1", "stage2", "extrap", "pinit")
+
+
+def l2_normalize(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def retrieve(query_desc: np.ndarray, db_desc: np.ndarray, k: int = 5, chunk: int = 4096
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Top-k database rows by cosine similarity for every query: (indices [Q,k], sims [Q,k])."""
+    q = l2_normalize(query_desc)
+    db = l2_normalize(db_desc)
+    k = min(k, len(db))
+    idx, sims = [], []
+    for s in range(0, len(q), chunk):
+        sim = q[s:s + chunk] @ db.T
+        top = np.argpartition(-sim, k - 1, axis=1)[:, :k]
+        part = np.take_along_axis(sim, top, axis=1)
+        order = np.argsort(-part, axis=1)
+        idx.append(np.take_along_axis(top, order, axis=1))
+        sims.append(np.take_along_axis(part, order, axis=1))
+    return np.concatenate(idx), np.concatenate(sims)
+
+
+def recall_at(query_xy: np.ndarray, db_xy: np.ndarray, topk: np.ndarray, k: int,
+              radius: float = POSITIVE_RADIUS_M) -> np.ndarray:
+    """Per query: True when one of the first k retrieved references is within `radius`."""
+    d = np.linalg.norm(db_xy[topk[:, :k]] - query_xy[:, None], axis=-1)
+    return (d <= radius).any(axis=1)
+
+
+def error_stats(err: np.ndarray) -> tuple[float, float]:
+    err = np.asarray(err, np.float64)
+    err = err[np.isfinite(err)]
+    if not len(err):
+        return float("nan"), float("nan")
+    return float(err.mean()), float(np.quantile(err, 0.9))
+
+
+def summarize(deck: np.ndarray, hit1: np.ndarray, hit5: np.ndarray, errors: dict[str, np.ndarray]
+              ) -> dict:
+    """{"decks": {deck: entry}, "mean_over_decks": entry}; entry = n, r1, r5 and
+    <name>_mean / <name>_p90 for every error array in `errors` (metres)."""
+    out = {}
+    for name in sorted(set(deck.tolist())):
+        sel = deck == name
+        entry = {"n": int(sel.sum()), "r1": 100.0 * float(hit1[sel].mean()),
+                 "r5": 100.0 * float(hit5[sel].mean())}
+        for key, err in errors.items():
+            entry[f"{key}_mean"], entry[f"{key}_p90"] = error_stats(err[sel])
+        out[name] = entry
+    mean = {}
+    if out:
+        keys = [k for k in next(iter(out.values())) if k != "n"]
+        mean = {"n": int(sum(e["n"] for e in out.values()))}
+        mean |= {k: float(np.nanmean([e[k] for e in out.values()])) for k in keys}
+    return {"decks": out, "mean_over_decks": mean}
+
+
+def quarter_errors(order_key: np.ndarray, group: np.ndarray, err: np.ndarray) -> dict:
+    """Error over time along each sequence (group = run/scene): mean of the first and the last
+    quarter of each sequence, pooled."""
+    first, last = [], []
+    for g in np.unique(group):
+        sel = np.flatnonzero(group == g)
+        sel = sel[np.argsort(order_key[sel], kind="stable")]
+        q = max(1, len(sel) // 4)
+        first.append(err[sel[:q]])
+        last.append(err[sel[-q:]])
+    f = float(np.mean(np.concatenate(first))) if first else float("nan")
+    l_ = float(np.mean(np.concatenate(last))) if last else float("nan")
+    return {"first_quarter_mean": f, "last_quarter_mean": l_,
+            "ratio_last_first": l_ / f if f > 0 else float("nan")}
+
+
+def reliability(confidence: np.ndarray, correct: np.ndarray, bins: int = 10) -> dict:
+    """Reliability curve: per confidence bin, mean stated confidence vs observed accuracy;
+    expected calibration error (ECE) weighted by bin size."""
+    confidence = np.clip(np.asarray(confidence, np.float64), 0, 1)
+    correct = np.asarray(correct, np.float64)
+    edges = np.linspace(0, 1, bins + 1)
+    rows, ece = [], 0.0
+    for i in range(bins):
+        sel = (confidence >= edges[i]) & ((confidence < edges[i + 1]) | (i == bins - 1))
+        if not sel.any():
+            continue
+        c, a = float(confidence[sel].mean()), float(correct[sel].mean())
+        rows.append({"lo": float(edges[i]), "hi": float(edges[i + 1]), "n": int(sel.sum()),
+                     "confidence": c, "accuracy": a})
+        ece += sel.mean() * abs(c - a)
+    return {"bins": rows, "ece": float(ece)}
+
+
+# ---------------------------------------------------------------- tables (paper layout)
+def _fmt(v, digits=3):
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "–"
+    return f"{v:.1f}" if digits == 1 else f"{v:.{digits}f}"
+
+
+def paper_table(rows: list[tuple[str, str, dict]], stat: str = "mean") -> str:
+    """Markdown table in the layout of the paper's Tables (method x mode rows; per deck
+    R@1, R@5, Stage1, Stage2, plus our baselines Extrap and p_init). rows: (method, mode,
+    report["decks"]). stat: "mean" or "p90"."""
+    head = "| Method | Mode |" + "".join(
+        f" {d} R@1 | {d} R@5 | {d} Stage1 | {d} Stage2 | {d} Extrap | {d} p_init |" for d in DECKS)
+    sep = "|---|---|" + "---|" * (6 * len(DECKS))
+    lines = [f"Errors in metres ({'mean' if stat == 'mean' else '90 % quantile'}); recalls in %.",
+             "", head, sep]
+    for method, mode, decks in rows:
+        cells = []
+        for d in DECKS:
+            e = decks.get(d)
+            if e is None:
+                cells += ["–"] * 6
+                continue
+            cells += [_fmt(e["r1"], 1), _fmt(e["r5"], 1)] + [
+                _fmt(e.get(f"{k}_{stat}")) for k in ERROR_KEYS]
+        lines.append(f"| {method} | {mode} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def ablation_table(rows: list[tuple[str, dict]], stat: str = "mean") -> str:
+    """Rows: (variant name, report["decks"]); cells: stage-2 error per deck."""
+    lines = [f"Stage-2 error in metres ({'mean' if stat == 'mean' else '90 % quantile'}).", "",
+             "| Model | " + " | ".join(f"layer {d[1]}" for d in DECKS) + " |",
+             "|---|" + "---|" * len(DECKS)]
+    for name, decks in rows:
+        lines.append(f"| {name} | " + " | ".join(
+            _fmt(decks.get(d, {}).get(f"stage2_{stat}")) for d in DECKS) + " |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,77 @@
+"""`proteus-edge train`: stage 1 (pre or tra) then stage 2, writing the models folder M.
+
+    M/stage1.pt, M/stage1.json   (model.stage1)
+    M/stage2.pt, M/stage2.json   (model.stage2; includes coord_norm, the CoordNorm fitted on
+                                  every survey position, used in training and for inference)
+    M/train_report.json          what was done, timings, per-epoch losses and val metrics
+
+`--stage 2` reuses M/stage1.* (so one stage-1 model serves several stage-2 variants, e.g. the
+ablations). Frozen activations are cached under `--cache` (default .cache/model).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from proteus_edge.calib.ship import CoordNorm
+from proteus_edge.errors import UserError
+from proteus_edge.model.data import crop_table, load_survey
+from proteus_edge.model.encode import DEFAULT_CACHE, SplitStage1, cached_activations, descriptors_features
+from proteus_edge.model.stage1 import load_stage1, read_stage1_config, save_stage1
+from proteus_edge.model.stage2 import save_stage2
+from proteus_edge.model.train_stage1 import train_stage1
+from proteus_edge.model.train_stage2 import PAPER_SCHEDULE, train_stage2
+from proteus_edge.report import write_json
+
+
+def survey_features(models_dir, ds, table, cache_dir):
+    """Descriptors + features of every survey crop with M's stage 1 (through the cache)."""
+    model = load_stage1(models_dir)
+    cfg = read_stage1_config(models_dir)
+    split = SplitStage1(model, cfg.get("trainable_blocks", 0))
+    acts = cached_activations(split, ds, table, model.spec.input_size, cache_dir,
+                              description="stage 1: frozen pass")
+    return descriptors_features(split, acts)
+
+
+def main(data, out, stage="all", stage1_cfg=None, stage2_cfg=None, weights=None,
+         cache_dir=DEFAULT_CACHE, json_path=None, paper_schedule=False, log=print) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    ds = load_survey(data)
+    table = crop_table(ds)
+    report = {"data": str(data), "models": str(out), "stage": stage,
+              "n_survey_frames": len(ds.frames()), "n_survey_crops": len(table)}
+    previous = out / "train_report.json"
+    if stage == "2" and previous.is_file():
+        report["stage1"] = json.loads(previous.read_text()).get("stage1")
+    if stage in ("1", "all"):
+        model, split, acts, r1 = train_stage1(ds, table, stage1_cfg or {}, cache_dir, weights, log)
+        save_stage1(model, out)
+        cfg = json.loads((out / "stage1.json").read_text())
+        cfg["trainable_blocks"] = split.trainable_blocks     # where the cache splits the net
+        (out / "stage1.json").write_text(json.dumps(cfg, indent=2) + "\n")
+        desc, feats = descriptors_features(split, acts)
+        report["stage1"] = r1
+    if stage in ("2", "all"):
+        if stage == "2":
+            if not (out / "stage1.json").is_file():
+                raise UserError(f"{out}/stage1.json is missing: run --stage 1 (or all) first")
+            desc, feats = survey_features(out, ds, table, cache_dir)
+        norm = CoordNorm.fit(np.array([[f.x, f.y] for f in ds.frames()]))
+        cfg2 = dict(stage2_cfg or {})
+        if paper_schedule:
+            cfg2 |= PAPER_SCHEDULE
+        model2, r2 = train_stage2(table, desc, feats, norm, cfg2, log)
+        save_stage2(model2, out, norm.to_dict(),
+                    {"train": {k: r2["cfg"][k] for k in ("r1_source", "history_noise", "epochs",
+                                                         "lr", "batch")}})
+        report["stage2"] = r2
+    report["total_s"] = round(time.time() - t0, 1)
+    write_json(out / "train_report.json", report)
+    write_json(json_path, report)
+    return report

@@ -1,0 +1,184 @@
+"""Stage-2 training (paper, "Implementation Details"): tuples of the same deck and yaw,
+temporally adjacent, the latest frame the query; loss of stage2.stage2_loss; AdamW, cosine
+schedule with warm-up, min lr 1e-7, batch 16. Features come from the (frozen) stage-1 module.
+
+Tuple roles (matching inference, where r1 is retrieved and r2, r3 are the two previous frames):
+    query = frame t, r2 = frame t-1, r3 = frame t-2 (same scene, same yaw)
+    r1 source:
+      "tuple"      frame t-3 (the paper's 4-frame tuple)
+      "retrieval"  drawn from the real stage-1 top-K of the query crop over the survey's train
+                   crops (the query crop itself excluded), wrong ones included (beyond paper)
+      "mixed"      either, 50/50 per sample
+History noise (beyond paper, `history_noise` metres): Gaussian noise on p_r2, p_r3, because on
+the device those are the system's own estimates, not ground truth.
+The best epoch is chosen by the stage-2 mean error on val tuples built as in evaluation
+(yaw-0 val queries, r1 = stage-1 top-1 over the survey minus the query crop).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+
+from proteus_edge.calib.ship import CoordNorm
+from proteus_edge.model.data import CropTable
+from proteus_edge.model.metrics import retrieve
+from proteus_edge.model.stage2 import Stage2Model, stage2_loss
+from proteus_edge.report import progress
+
+STAGE2_DEFAULTS = {
+    "epochs": 12, "batch": 16, "lr": 3e-4, "weight_decay": 1e-4, "warmup_frac": 0.1,
+    "min_lr": 1e-7, "dim": 768, "heads": 8, "tau": 10.0, "ablate": None,
+    "lambda_abs": 1.0, "lambda_geo": 0.2, "lambda_cons": 0.3, "rho": 0.1,
+    "r1_source": "retrieval", "topk": 5, "history_noise": 0.0, "seed": 0,
+}
+PAPER_SCHEDULE = {"epochs": 300, "lr": 2e-5, "warmup_frac": 0.1}
+
+
+def history_rows(table: CropTable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every row: rows of the same scene and yaw at t-1, t-2, t-3 (-1 where missing)."""
+    lut = table.lookup()
+    prev = np.full((len(table), 3), -1, np.int64)
+    for r, (s, i, y) in enumerate(zip(table.scene, table.index, table.yaw)):
+        for k in range(3):
+            prev[r, k] = lut.get((s, int(i) - k - 1, int(y)), -1)
+    return prev[:, 0], prev[:, 1], prev[:, 2]
+
+
+def retrieval_topk(desc: np.ndarray, queries: np.ndarray, db: np.ndarray, k: int) -> np.ndarray:
+    """Top-k database rows for each query row, the query row itself excluded."""
+    top, _ = retrieve(desc[queries], desc[db], k=k + 1)
+    rows = db[top]
+    out = np.empty((len(queries), k), np.int64)
+    for n, (q, r) in enumerate(zip(queries, rows)):
+        out[n] = r[r != q][:k]
+    return out
+
+
+class TupleSampler:
+    def __init__(self, table: CropTable, desc: np.ndarray, norm: CoordNorm, cfg: dict,
+                 split: str = "train"):
+        self.table, self.norm, self.cfg = table, norm, cfg
+        p1, p2, p3 = history_rows(table)
+        need_t3 = cfg["r1_source"] == "tuple"
+        ok = (table.split == split) & (p1 >= 0) & (p2 >= 0) & ((p3 >= 0) if need_t3 else True)
+        self.q = np.flatnonzero(ok)
+        self.r2, self.r3, self.r_t3 = p1[self.q], p2[self.q], p3[self.q]
+        self.topk = None
+        if cfg["r1_source"] in ("retrieval", "mixed"):
+            db = np.flatnonzero(table.split == "train")
+            self.topk = retrieval_topk(desc, self.q, db, cfg["topk"])
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+    def r1(self, rng: np.random.Generator, sel: np.ndarray) -> np.ndarray:
+        src = self.cfg["r1_source"]
+        tuple_r1 = np.where(self.r_t3[sel] >= 0, self.r_t3[sel], self.r2[sel])
+        if src == "tuple":
+            return tuple_r1
+        # top-1 half of the time, else uniform among the top-K: wrong retrievals included
+        pick = np.where(rng.random(len(sel)) < 0.5, 0, rng.integers(0, self.topk.shape[1], len(sel)))
+        retr = self.topk[sel, pick]
+        if src == "mixed":
+            return np.where(rng.random(len(sel)) < 0.5, tuple_r1, retr)
+        return retr
+
+
+def make_batch(table, feats, norm, q, r1, r2, r3, noise_m=0.0, rng=None):
+    xy = table.xy
+    hist = np.stack([xy[r2], xy[r3]], axis=1)
+    if noise_m > 0:
+        hist = hist + rng.normal(0, noise_m, hist.shape)
+    pos = np.concatenate([xy[r1][:, None], hist], axis=1)
+    az = np.stack([table.yaw[q], table.yaw[r1], table.yaw[r2], table.yaw[r3]], 1)
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)
+    return (t(feats[q]), t(np.stack([feats[r1], feats[r2], feats[r3]], 1)),
+            t(norm.normalize(pos)), t(az), t(norm.normalize(xy[q])))
+
+
+def val_tuples(table: CropTable, desc: np.ndarray):
+    p1, p2, _ = history_rows(table)
+    q = np.flatnonzero((table.split == "val") & (table.yaw == 0) & (p1 >= 0) & (p2 >= 0))
+    if not len(q):
+        return None
+    db = np.flatnonzero(table.split != "test")
+    r1 = retrieval_topk(desc, q, db, 1)[:, 0]
+    return q, r1, p1[q], p2[q]
+
+
+@torch.no_grad()
+def predict(model, table, feats, norm, q, r1, r2, r3, batch=256) -> np.ndarray:
+    model.eval()
+    out = []
+    for s in range(0, len(q), batch):
+        fq, fr, pr, az, _ = make_batch(table, feats, norm, q[s:s + batch], r1[s:s + batch],
+                                       r2[s:s + batch], r3[s:s + batch])
+        out.append(model(fq, fr, pr, az)[0].numpy())
+    return norm.denormalize(np.concatenate(out))
+
+
+def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: CoordNorm,
+                 cfg: dict, log=print) -> tuple[Stage2Model, dict]:
+    cfg = STAGE2_DEFAULTS | {k: v for k, v in cfg.items() if v is not None or k == "ablate"}
+    rng = np.random.default_rng(cfg["seed"])
+    torch.manual_seed(cfg["seed"])
+    model = Stage2Model(feats.shape[1], cfg["dim"], cfg["heads"], cfg["tau"], cfg["ablate"])
+    sampler = TupleSampler(table, desc, norm, cfg)
+    if not len(sampler):
+        from proteus_edge.errors import UserError
+        raise UserError("no stage-2 training tuples: each scene needs at least 4 train frames")
+    val = val_tuples(table, desc)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+    steps_per_epoch = math.ceil(len(sampler) / cfg["batch"])
+    total = steps_per_epoch * cfg["epochs"]
+    warm = max(1, int(cfg["warmup_frac"] * total))
+    floor = cfg["min_lr"] / cfg["lr"]
+
+    def lr_at(step):   # linear warm-up, then cosine down to min_lr
+        if step < warm:
+            return (step + 1) / warm
+        prog = (step - warm) / max(1, total - warm)
+        return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * prog))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+    report = {"cfg": cfg, "tuples": len(sampler), "loss_by_epoch": [], "val_mean_m_by_epoch": []}
+    best = (float("inf"), None, 0)
+    t0 = time.time()
+    for epoch in range(1, cfg["epochs"] + 1):
+        model.train()
+        order = rng.permutation(len(sampler))
+        losses = []
+        for s in progress(range(0, len(order), cfg["batch"]), total=steps_per_epoch,
+                          description=f"stage 2 epoch {epoch}/{cfg['epochs']}"):
+            sel = order[s:s + cfg["batch"]]
+            r1 = sampler.r1(rng, sel)
+            fq, fr, pr, az, gt = make_batch(table, feats, norm, sampler.q[sel], r1,
+                                            sampler.r2[sel], sampler.r3[sel],
+                                            cfg["history_noise"], rng)
+            pred, _, _ = model(fq, fr, pr, az)
+            loss, _ = stage2_loss(pred, gt, pr, cfg["lambda_abs"], cfg["lambda_geo"],
+                                  cfg["lambda_cons"], cfg["rho"])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(loss))
+        report["loss_by_epoch"].append(float(np.mean(losses)))
+        if val is not None:
+            q, r1, r2, r3 = val
+            err = np.linalg.norm(predict(model, table, feats, norm, q, r1, r2, r3)
+                                 - table.xy[q], axis=1)
+            v = float(err.mean())
+        else:
+            v = report["loss_by_epoch"][-1]
+        report["val_mean_m_by_epoch"].append(v)
+        log(f"stage 2 epoch {epoch}: loss {report['loss_by_epoch'][-1]:.4f}, val mean {v:.3f} m")
+        if v <= best[0]:
+            best = (v, {k: t.clone() for k, t in model.state_dict().items()}, epoch)
+    model.load_state_dict(best[1])
+    report |= {"best_epoch": best[2], "best_val_mean_m": best[0],
+               "train_s": round(time.time() - t0, 1)}
+    return model.eval(), report

@@ -1,0 +1,146 @@
+"""Stage 1: backbone registry, Lite0 weights, aggregators, one-pass descriptor + feature,
+ONNX parity, the cached-activation path and the kornia crops."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+import pytest
+import timm
+import torch
+
+from proteus_edge.calib.equirect import CropSpec, crop
+from proteus_edge.errors import UserError
+from proteus_edge.model.backbones import lite0_weights_path
+from proteus_edge.model.crops_torch import augment, crop_batch
+from proteus_edge.model.encode import SplitStage1
+from proteus_edge.model.stage1 import Stage1Model, load_stage1, save_stage1
+
+
+@pytest.fixture(scope="module")
+def lite0():
+    return Stage1Model("efficientnet_lite0", input_size=96).eval()
+
+
+def test_lite0_weights_are_the_package_file_in_order(lite0):
+    state = torch.load(lite0_weights_path(), map_location="cpu", weights_only=True)
+    ours = lite0.backbone.net.state_dict()
+    src = [(k, v) for k, v in state.items() if not k.startswith("_fc.")]
+    assert len(src) == len(ours)
+    for (sk, sv), (ok, ov) in zip(src, ours.items()):
+        assert sv.shape == ov.shape, (sk, ok)
+        assert torch.equal(sv, ov), (sk, ok)
+
+
+def test_lite0_classifies_a_real_photo():
+    # The package's weights in timm's efficientnet_lite0 with mean = std = 0.5 (TF
+    # preprocessing): Grace Hopper's portrait (shipped with matplotlib) is ImageNet class 652,
+    # "military uniform". Wrong key mapping or wrong normalization breaks this.
+    import matplotlib.cbook as cbook
+    from proteus_edge.model.backbones import load_in_order
+
+    img = cv2.imread(cbook.get_sample_data("grace_hopper.jpg", asfileobj=False))[:, :, ::-1]
+    x = torch.from_numpy(cv2.resize(img, (224, 224)).copy()).permute(2, 0, 1)[None].float() / 255
+    net = timm.create_model("efficientnet_lite0").eval()
+    load_in_order(net, torch.load(lite0_weights_path(), map_location="cpu", weights_only=True), "pkg")
+    with torch.no_grad():
+        probs = net((x - 0.5) / 0.5).softmax(-1)[0]
+        flipped = net((x.flip(-1) - 0.5) / 0.5).softmax(-1)[0]
+    assert int(probs.argmax()) == 652 and float(probs[652]) > 0.3
+    assert int(flipped.argmax()) == 652
+
+
+def test_descriptor_and_feature_in_one_pass(lite0):
+    x = torch.rand(3, 3, 96, 96)
+    with torch.no_grad():
+        d, f = lite0(x)
+        fmap = lite0.backbone((x - 0.5) / 0.5).flatten(2)
+    assert d.shape == (3, 512) and f.shape == (3, 2 * 1280) == (3, lite0.feature_dim)
+    assert torch.allclose(d.norm(dim=1), torch.ones(3), atol=1e-5)
+    assert torch.allclose(f, torch.cat([fmap.amax(2), fmap.mean(2)], 1), atol=1e-5)
+    assert lite0.config()["normalization"] == "inside" and lite0.config()["channel_order"] == "RGB"
+
+
+def test_user_weights_file_for_a_vit(tmp_path):
+    # A small randomly initialised DINOv2-style ViT saved to a file and loaded back.
+    kw = {"depth": 2, "embed_dim": 64, "num_heads": 2}
+    src = timm.create_model("vit_small_patch14_dinov2", img_size=56, num_classes=0, **kw)
+    torch.save(src.state_dict(), tmp_path / "vit.pth")
+    m = Stage1Model("dinov2_vits14", weights=tmp_path / "vit.pth", input_size=56,
+                    timm_kwargs=kw).eval()
+    for (k, a), b in zip(src.state_dict().items(), m.backbone.net.state_dict().values()):
+        assert torch.equal(a, b), k
+    x = torch.rand(2, 3, 56, 56)
+    with torch.no_grad():
+        d, f = m(x)
+        tokens = src.forward_features((x - m.mean) / m.std)
+    assert m.kind == "vit" and d.shape == (2, 512) and f.shape == (2, 128)
+    assert torch.allclose(f, torch.cat([tokens[:, 0], tokens[:, 1:].mean(1)], 1), atol=1e-5)
+    # a file for another architecture is one clear error
+    torch.save(timm.create_model("resnet18").state_dict(), tmp_path / "resnet.pth")
+    with pytest.raises(UserError, match="missing|tensors"):
+        Stage1Model("dinov2_vits14", weights=tmp_path / "resnet.pth", input_size=56, timm_kwargs=kw)
+    with pytest.raises(UserError, match="--weights"):
+        Stage1Model("dinov2_vits14", input_size=56, timm_kwargs=kw)
+    with pytest.raises(UserError, match="unknown backbone"):
+        Stage1Model("no_such_net")
+
+
+def _onnx_parity(model, x, path):
+    torch.onnx.export(model, (x,), str(path), input_names=["image"],
+                      output_names=["descriptor", "feature"],
+                      dynamic_axes={"image": {0: "N"}, "descriptor": {0: "N"}, "feature": {0: "N"}},
+                      dynamo=False, opset_version=17)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    x2 = torch.rand(5, *x.shape[1:])               # another batch size: dynamic batch
+    with torch.no_grad():
+        d, f = model(x2)
+    od, of = sess.run(None, {"image": x2.numpy()})
+    assert od.shape == (5, 512)
+    assert np.abs(od - d.numpy()).max() < 1e-4
+    assert np.abs(of - f.numpy()).max() < 1e-3 * max(1.0, float(f.abs().max()))
+
+
+@pytest.mark.parametrize("aggregator", ["gem", "netvlad"])
+def test_stage1_onnx_matches_torch(tmp_path, aggregator):
+    model = Stage1Model("efficientnet_lite0", aggregator, input_size=64).eval()
+    _onnx_parity(model, torch.rand(2, 3, 64, 64), tmp_path / "s1.onnx")
+
+
+def test_save_load_roundtrip_and_cached_path(tmp_path, lite0):
+    lite0.aggregator.p.data.fill_(2.5)               # a non-default trained value survives
+    save_stage1(lite0, tmp_path)
+    loaded = load_stage1(tmp_path)
+    x = torch.rand(2, 3, 96, 96)
+    with torch.no_grad():
+        a, b = lite0(x), loaded(x)
+    assert torch.allclose(a[0], b[0], atol=1e-6) and torch.allclose(a[1], b[1], atol=1e-5)
+    # frozen part + tail (what fine-tuning and the caches use) == the module's forward
+    for k in (0, 1, 2):
+        split = SplitStage1(loaded, k)
+        with torch.no_grad():
+            d, f = split.from_acts(split.frozen_acts(x))
+        assert torch.allclose(d, a[0], atol=1e-5) and torch.allclose(f, a[1], atol=1e-4)
+
+
+def test_kornia_crop_matches_calib_crop():
+    rng = np.random.default_rng(1)
+    pano = cv2.GaussianBlur(rng.random((128, 256, 3)).astype(np.float32), (0, 0), 3)
+    pano = (pano - pano.min()) / (pano.max() - pano.min())
+    specs = [CropSpec(y, 0.0, 120.0, 64, 64) for y in (0.0, 60.0, 179.0, 300.0)]  # 179: seam
+    torch_crops = crop_batch(torch.from_numpy(pano).permute(2, 0, 1)[None].repeat(4, 1, 1, 1), specs)
+    for spec, tc in zip(specs, torch_crops):
+        ref = crop(pano, spec)
+        diff = np.abs(tc.permute(1, 2, 0).numpy() - ref)
+        assert diff.max() < 0.01 and diff.mean() < 1e-3, spec
+    # a crop at another yaw is clearly different (the comparison can fail)
+    other = crop(pano, CropSpec(30.0, 0.0, 120.0, 64, 64))
+    assert np.abs(torch_crops[0].permute(1, 2, 0).numpy() - other).mean() > 0.02
+
+
+def test_augmentation_changes_images_but_keeps_range():
+    torch.manual_seed(0)
+    x = torch.rand(8, 3, 32, 32) * 0.5 + 0.25
+    y = augment(x)
+    assert y.shape == x.shape and float(y.min()) >= 0 and float(y.max()) <= 1
+    assert float((y - x).abs().mean()) > 1e-3

@@ -1,0 +1,166 @@
+"""Stage 2: the paper's equations, degenerate inputs, ablations, loss, ONNX parity."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from proteus_edge.model.stage2 import (Stage2Model, load_stage2, local_frame, pair_descriptors,
+                                       save_stage2, stage2_loss)
+
+F = 32
+NAMES_IN = ["query_feature", "ref_features", "ref_positions", "azimuths"]
+NAMES_OUT = ["position", "p_init", "weights"]
+
+
+def inputs(n=4, seed=0, positions=None):
+    g = torch.Generator().manual_seed(seed)
+    p = torch.rand(n, 3, 2, generator=g) * 2 - 1 if positions is None else positions
+    return (torch.randn(n, F, generator=g), torch.randn(n, 3, F, generator=g), p,
+            torch.rand(n, 4, generator=g) * 300)
+
+
+def small(ablate=None):
+    torch.manual_seed(0)
+    return Stage2Model(F, dim=48, heads=4, ablate=ablate).eval()
+
+
+def test_pair_descriptors_and_local_frame_follow_the_equations():
+    p = torch.tensor([[[0.0, 0.0], [3.0, 0.0], [1.0, 2.0]]])
+    g = pair_descriptors(p)[0]
+    assert torch.allclose(g[0], torch.tensor([3.0, 0.0, 3.0, 0.0]))                # (1,2)
+    assert torch.allclose(g[1], torch.tensor([1.0, 2.0, math.sqrt(5), math.atan2(2, 1)]))
+    assert torch.allclose(g[2], torch.tensor([-2.0, 2.0, math.sqrt(8), math.atan2(2, -2)]))
+    c, T = local_frame(p)
+    assert torch.allclose(c, torch.tensor([[4 / 3, 2 / 3]]))
+    assert torch.allclose(T[0], torch.tensor([[1.0, 0.0], [0.0, 1.0]]), atol=1e-6)   # e_x, e_y columns
+    # v2 on the other side of v1: Gram-Schmidt gives e_y = -perp (a reflection), as the paper
+    _, T2 = local_frame(torch.tensor([[[0.0, 0.0], [3.0, 0.0], [1.0, -2.0]]]))
+    assert torch.allclose(T2[0], torch.tensor([[1.0, 0.0], [0.0, -1.0]]), atol=1e-6)
+
+
+def test_collinear_and_identical_references_give_an_orthonormal_frame():
+    collinear = torch.tensor([[[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]])
+    _, T = local_frame(collinear)
+    s = 1 / math.sqrt(2)
+    assert torch.allclose(T[0], torch.tensor([[s, -s], [s, s]]), atol=1e-6)  # u2 = (-v1y, v1x)
+    for p in (torch.zeros(1, 3, 2), torch.tensor([[[0.5, 0.5], [0.5, 0.5], [0.9, 0.1]]])):
+        _, T = local_frame(p)
+        assert torch.isfinite(T).all()
+        assert torch.allclose(T[0].T @ T[0], torch.eye(2), atol=1e-5)
+
+
+def test_pinit_is_the_similarity_weighted_centroid_and_zero_delta_gives_centroid():
+    m = small()
+    fq, fr, p, az = inputs()
+    with torch.no_grad():
+        last = m.psi_reg[-1]
+        last.weight.zero_(), last.bias.zero_()         # delta_local = 0
+        pos, p_init, w = m(fq, fr, p, az)
+        a, b = m.phi(fq), m.phi(fr)
+        cos = torch.nn.functional.cosine_similarity(b, a.unsqueeze(1), dim=-1)
+    assert torch.allclose(w, torch.softmax(10.0 * cos, -1), atol=1e-5)
+    assert torch.allclose(p_init, (w.unsqueeze(-1) * p).sum(1), atol=1e-6)
+    assert torch.allclose(pos, p.mean(1), atol=1e-6)                      # p_hat = c + T*0
+    # the local frame rotates with the references: rotating the inputs rotates the output
+    m2 = small()
+    R = torch.tensor([[0.0, -1.0], [1.0, 0.0]])
+    with torch.no_grad():
+        m2.psi_reg[-1].bias.copy_(torch.tensor([0.3, -0.2]))
+        m2.psi_reg[-1].weight.zero_()
+        out = m2(fq, fr, p, az)[0]
+        out_rot = m2(fq, fr, p @ R.T, az)[0]
+    c, T = local_frame(p)
+    expect = c + (T @ torch.tensor([0.3, -0.2]))
+    assert torch.allclose(out, expect, atol=1e-5)
+    assert torch.allclose(out_rot, expect @ R.T, atol=1e-5)
+
+
+def test_ablation_variants():
+    fq, fr, p, az = inputs()
+    full, geo, loc, azi = small(), small("geo"), small("loc"), small("azi")
+    assert not hasattr(geo, "psi_pair") and not hasattr(geo, "psi_geo") and hasattr(geo, "psi_yaw")
+    assert not hasattr(azi, "psi_yaw") and hasattr(azi, "psi_geo")
+    with torch.no_grad():
+        az2 = az + 60
+        assert not torch.allclose(full(fq, fr, p, az)[0], full(fq, fr, p, az2)[0])
+        assert torch.allclose(azi(fq, fr, p, az)[0], azi(fq, fr, p, az2)[0])
+        loc.psi_reg[-1].weight.zero_(), loc.psi_reg[-1].bias.zero_()
+        pos, p_init, _ = loc(fq, fr, p, az)
+    assert torch.allclose(pos, p_init)                      # w/o Loc: p_hat = p_init + delta
+
+
+def test_degenerate_inputs_give_finite_sensible_outputs():
+    m = small()
+    fq, fr, p, az = inputs(3)
+    same = torch.full((3, 3, 2), 0.25)
+    nan_fq = fq.clone()
+    nan_fq[0, :5] = float("nan")
+    nan_fr = fr.clone()
+    nan_fr[1, 2] = float("inf")
+    other_deck = p.clone()
+    other_deck[:, 0, 1] += 1.5                             # r1 retrieved on another deck
+    with torch.no_grad():
+        for args in [(fq, fr, same, az), (nan_fq, nan_fr, p, az), (fq, fr, other_deck, az)]:
+            pos, p_init, w = m(*args)
+            assert torch.isfinite(pos).all() and torch.isfinite(p_init).all()
+            assert torch.allclose(w.sum(-1), torch.ones(3), atol=1e-5)
+        pos, _, _ = m(fq, fr, same, az)
+    assert (pos - 0.25).abs().max() < 2.0                   # near the (single) reference point
+    # gradients through the guards stay finite (training on a robot standing still)
+    m.train()
+    same_g = same.clone().requires_grad_(True)
+    pos, _, _ = m(fq, fr, same_g, az)
+    loss, _ = stage2_loss(pos, torch.zeros(3, 2), same_g)
+    loss.backward()
+    assert torch.isfinite(same_g.grad).all()
+    assert all(torch.isfinite(q.grad).all() for q in m.parameters() if q.grad is not None)
+
+
+def test_loss_matches_the_paper():
+    pred = torch.tensor([[0.0, 0.0], [1.0, 0.0]])
+    gt = torch.tensor([[0.0, 1.0], [1.0, 0.0]])
+    refs = torch.tensor([[[0.0, 0.5], [0.0, 0.5], [0.0, 0.5]], [[1.0, 0.0], [1.0, 0.0], [1.0, 0.3]]])
+    total, parts = stage2_loss(pred, gt, refs)
+    l_abs = (1.0 + 0.0) / 2
+    c2 = torch.tensor([1.0, 0.1])
+    l_geo = ((0.5 + 0.3 * (0.5 - 0.1)) + (float(torch.norm(pred[1] - c2)) + 0.0)) / 2
+    assert parts["abs"] == pytest.approx(l_abs, abs=1e-5)
+    assert parts["geo_cons"] == pytest.approx(l_geo, abs=1e-5)
+    assert float(total) == pytest.approx(1.0 * l_abs + 0.2 * l_geo, abs=1e-5)
+
+
+@pytest.mark.parametrize("ablate", [None, "geo", "loc", "azi"])
+def test_stage2_onnx_matches_torch_including_degenerate_geometry(tmp_path, ablate):
+    m = small(ablate)
+    path = tmp_path / "s2.onnx"
+    torch.onnx.export(m, inputs(2), str(path), input_names=NAMES_IN, output_names=NAMES_OUT,
+                      dynamic_axes={k: {0: "N"} for k in NAMES_IN + NAMES_OUT},
+                      dynamo=False, opset_version=17)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    fq, fr, p, az = inputs(6, seed=3)
+    p[1] = torch.tensor([[0.1, 0.1], [0.3, 0.3], [0.5, 0.5]])       # collinear
+    p[2] = 0.4                                                      # identical
+    p[3, 1] = p[3, 0]                                               # v1 = 0
+    fq[4, 0] = float("nan")
+    with torch.no_grad():
+        ref = m(fq, fr, p, az)
+    got = sess.run(None, {k: v.numpy() for k, v in zip(NAMES_IN, (fq, fr, p, az))})
+    for a, b in zip(got, ref):
+        assert np.isfinite(a).all()
+        assert np.abs(a - b.numpy()).max() < 1e-4
+
+
+def test_save_load_roundtrip(tmp_path):
+    m = small("azi")
+    save_stage2(m, tmp_path, {"min": [0.0, -80.0], "scale": 160.0})
+    back = load_stage2(tmp_path)
+    args = inputs()
+    with torch.no_grad():
+        assert torch.allclose(m(*args)[0], back(*args)[0])
+    import json
+    cfg = json.loads((tmp_path / "stage2.json").read_text())
+    assert cfg["tau"] == 10.0 and cfg["ablate"] == "azi" and cfg["coord_norm"]["scale"] == 160.0

@@ -17,6 +17,7 @@ points = arrays(np.float64, st.tuples(st.integers(2, 40), st.just(2)), elements=
 deck_names = st.sampled_from(XHZ_DECKS.names)
 
 
+@settings(deadline=None)   # shared 2-core CI: no per-example time limit
 @given(points)
 def test_normalization_round_trip_and_range(xy):
     span = xy.max(axis=0) - xy.min(axis=0)
@@ -34,6 +35,7 @@ def test_normalization_round_trip_and_range(xy):
     np.testing.assert_allclose(norm.denormalize(n), xy, atol=1e-9 * max(1.0, np.abs(xy).max()))
 
 
+@settings(deadline=None)   # shared 2-core CI: no per-example time limit
 @given(st.tuples(coord, coord), st.floats(1e-3, 1e4), arrays(np.float64, (7, 2),
        elements=st.floats(-1, 1)))
 def test_denormalize_then_normalize(lo, scale, n):
@@ -49,6 +51,7 @@ def test_degenerate_normalization():
     np.testing.assert_allclose(norm.denormalize([-1.0, -1.0]), [3.0, -4.0])
 
 
+@settings(deadline=None)   # shared 2-core CI: no per-example time limit
 @given(deck_names, st.tuples(coord, st.floats(-24.9, 24.9)))
 def test_ship_local_round_trip_and_locate(deck, local):
     frame = ShipFrame()
@@ -63,6 +66,7 @@ def test_ship_local_round_trip_and_locate(deck, local):
     np.testing.assert_allclose(back, local, atol=1e-9)
 
 
+@settings(deadline=None)   # shared 2-core CI: no per-example time limit
 @given(st.floats(0.5, 1000.0), st.tuples(coord, coord), deck_names,
        arrays(np.float64, (5, 2), elements=st.floats(-5e4, 5e4)))
 def test_cad_metres_round_trip(units_per_metre, origin, deck, cad):
@@ -84,7 +88,7 @@ def test_paper_cad_scale():
     np.testing.assert_allclose(frame.cad_to_ship("L1", [900.0, 210.0]), [10.0, -23.0])
 
 
-@settings(max_examples=50)
+@settings(max_examples=50, deadline=None)
 @given(st.floats(0.5, 1000.0), st.tuples(coord, coord), points)
 def test_ship_frame_dict_round_trip(units_per_metre, origin, xy):
     assume(np.ptp(xy, axis=0).max() > 1e-3)

@@ -44,7 +44,7 @@ def raw_frame(version: int, mtype: int, seq: int, payload: bytes, crc_xor: int =
     """A frame built by hand (for the cases the encoder never makes)."""
     raw = struct.pack("<BBHB", version, mtype, seq, len(payload)) + payload
     raw += struct.pack("<H", P.crc16(raw) ^ crc_xor)
-    return P.cobs_encode(raw) + b"\x00"
+    return b"\x00" + P.cobs_encode(raw) + b"\x00"
 
 
 def rejected_frames() -> list[tuple[str, bytes, str]]:

@@ -3,7 +3,7 @@
 Spec: PROTOCOL.md beside this file. The C library in c/ implements the same bytes; the golden
 vectors (golden.py) keep the two byte-identical.
 
-Wire frame:  COBS( header | payload | crc16 ) 0x00
+Wire frame:  0x00 COBS( header | payload | crc16 ) 0x00
   header   version u8 (major << 4 | minor), type u8, seq u16 LE, payload length u8
   crc16    CRC-16/CCITT-FALSE over header and payload, LE
 """
@@ -367,13 +367,14 @@ def cobs_decode(data: bytes) -> bytes:
 
 
 def encode(msg: Message, seq: int) -> bytes:
-    """One complete frame on the wire: COBS(header | payload | crc) followed by 0x00."""
+    """One complete frame on the wire: 0x00, COBS(header | payload | crc), 0x00. The leading
+    delimiter ends whatever noise came before, so noise between frames never costs a frame."""
     if not 0 <= seq <= 0xFFFF:
         raise ValueError(f"seq must be 0..65535, got {seq}")
     payload = msg._pack()
     raw = _HEADER.pack(VERSION_BYTE, int(msg.TYPE), seq, len(payload)) + payload
     raw += _CRC.pack(crc16(raw))
-    return cobs_encode(raw) + b"\x00"
+    return b"\x00" + cobs_encode(raw) + b"\x00"
 
 
 class Encoder:
@@ -420,9 +421,8 @@ def parse_payload(version: int, mtype: int, seq: int, payload: bytes) -> Message
 
 
 def decode_frame(encoded: bytes) -> Message | None:
-    """Decode one frame without its 0x00 delimiter (or with it, as the last byte)."""
-    if encoded[-1:] == b"\x00":
-        encoded = encoded[:-1]
+    """Decode one frame, with or without its 0x00 delimiters."""
+    encoded = encoded.strip(b"\x00")
     return parse_payload(*check_raw(cobs_decode(encoded)))
 
 
@@ -511,9 +511,9 @@ class StreamDecoder:
 
 
 def frame_size(msg_type: MsgType) -> int:
-    """Bytes on the wire for one frame of this type, delimiter included."""
+    """Bytes on the wire for one frame of this type, both delimiters included."""
     raw = HEADER_SIZE + MESSAGE_CLASSES[msg_type]._FMT.size + CRC_SIZE
-    return raw + raw // 254 + 1 + 1
+    return raw + raw // 254 + 1 + 2
 
 
 FRAME_SIZES = {t.name.lower(): frame_size(t) for t in MsgType}

@@ -36,10 +36,10 @@ def test_cobs_reference_vectors(raw, enc):
 
 
 def test_frame_sizes_fit_9600_baud_at_5hz():
-    assert P.FRAME_SIZES["pose"] == len(P.encode(P.Pose(0, 0, 0, 0), 0)) == 32
-    assert P.FRAME_SIZES["heartbeat"] == len(P.encode(P.Heartbeat(0, "lost", "", ""), 0)) == 46
+    assert P.FRAME_SIZES["pose"] == len(P.encode(P.Pose(0, 0, 0, 0), 0)) == 33
+    assert P.FRAME_SIZES["heartbeat"] == len(P.encode(P.Heartbeat(0, "lost", "", ""), 0)) == 47
     worst = 5 * P.FRAME_SIZES["pose"] + P.FRAME_SIZES["heartbeat"]  # bytes/s
-    assert worst == 206 and worst / 960 < 0.25  # 9600 baud 8N1 carries 960 bytes/s
+    assert worst == 212 and worst / 960 < 0.25  # 9600 baud 8N1 carries 960 bytes/s
 
 
 def test_pose_fields_roundtrip_with_stated_resolution():
@@ -81,7 +81,7 @@ def test_heartbeat_versions_are_truncated_on_character_boundaries():
     assert got.uptime_s == 3600 and got.state == "tracking"
     assert got.software_version == "0.1.0+abcdef0123"          # 16 bytes
     assert got.bundle_version == "pont-é-é-é-é"                # 15 bytes: no half 'é'
-    assert len(frame) == 46
+    assert len(frame) == 47
 
 
 def test_commands_and_acks():
@@ -135,7 +135,7 @@ def test_counters_for_noise_idle_fill_and_runaway_bytes():
                    + good)
     assert out == [P.DeckHint(1)]
     assert dec.crc_errors == 1 and dec.framing_errors == 1 and dec.oversize == 1
-    assert dec.bytes_discarded == (len(good) - 1) + 3 + 5000
+    assert dec.bytes_discarded == (len(good) - 2) + 3 + 5000     # delimiters not counted
     assert len(dec._buf) == 0
     # memory stays bounded while a run without delimiter goes on, chunk after chunk
     for _ in range(50):

@@ -43,6 +43,6 @@ void hal_uart_write(const uint8_t *data, size_t len)
     }
 }
 
-uint32_t hal_millis(void) { return bytes_in * 10u / 96u; }   /* 960 bytes/s at 9600 8N1 */
+uint32_t hal_millis(void) { return bytes_in * 25u / 24u; }   /* 960 bytes/s at 9600 8N1 */
 
 void hal_log(const char *line) { puts(line); }

@@ -9,7 +9,7 @@
  * It returns PFB_MSG when *msg holds a decoded message. One parser must not be fed from two
  * contexts at once.
  *
- * Sending: pfb_encode() writes one complete frame (delimiter included) into a caller buffer;
+ * Sending: pfb_encode() writes one complete frame (0x00, COBS bytes, 0x00) into a caller buffer;
  * the pfb_encode_<command>() helpers build the inbound commands.
  */
 #ifndef PROTEUS_FB_H
@@ -38,8 +38,8 @@ extern "C" {
 #error "PFB_MAX_PAYLOAD must be 37..255 (the heartbeat payload is 37 bytes)"
 #endif
 #define PFB_MAX_RAW (PFB_HEADER_SIZE + PFB_MAX_PAYLOAD + PFB_CRC_SIZE)
-/* Worst-case bytes on the wire for a raw frame of n bytes: COBS overhead plus the delimiter. */
-#define PFB_ENCODED_SIZE(n) ((n) + (n) / 254 + 1 + 1)
+/* Bytes on the wire for a raw frame of n bytes: COBS overhead plus the two delimiters. */
+#define PFB_ENCODED_SIZE(n) ((n) + (n) / 254 + 1 + 2)
 #define PFB_MAX_FRAME PFB_ENCODED_SIZE(PFB_MAX_RAW)
 
 /* Message types. 0x01..0x0F edge -> controller, 0x10..0x1F controller -> edge. */
@@ -52,12 +52,12 @@ enum {
     PFB_TYPE_SET_RATE = 0x12
 };
 
-/* Payload sizes of v1.0 and frame sizes on the wire (delimiter included). */
+/* Payload sizes of v1.0 and frame sizes on the wire (both delimiters included). */
 enum {
     PFB_POSE_PAYLOAD = 23, PFB_HEARTBEAT_PAYLOAD = 37, PFB_ACK_PAYLOAD = 4,
     PFB_RESET_HISTORY_PAYLOAD = 0, PFB_DECK_HINT_PAYLOAD = 1, PFB_SET_RATE_PAYLOAD = 2,
-    PFB_POSE_FRAME = 32, PFB_HEARTBEAT_FRAME = 46, PFB_ACK_FRAME = 13,
-    PFB_RESET_HISTORY_FRAME = 9, PFB_DECK_HINT_FRAME = 10, PFB_SET_RATE_FRAME = 11
+    PFB_POSE_FRAME = 33, PFB_HEARTBEAT_FRAME = 47, PFB_ACK_FRAME = 14,
+    PFB_RESET_HISTORY_FRAME = 10, PFB_DECK_HINT_FRAME = 11, PFB_SET_RATE_FRAME = 12
 };
 
 enum { PFB_STATUS_OK = 0, PFB_STATUS_COARSE = 1, PFB_STATUS_LOST = 2 };

@@ -296,12 +296,17 @@ static size_t frame(uint8_t type, uint16_t seq, const uint8_t *payload, size_t p
         memcpy(raw + PFB_HEADER_SIZE, payload, plen);
     }
     put16(raw + PFB_HEADER_SIZE + plen, pfb_crc16(raw, PFB_HEADER_SIZE + plen));
-    n = pfb_cobs_encode(raw, PFB_HEADER_SIZE + plen + PFB_CRC_SIZE, out, cap);
-    if (n == 0 || n >= cap) {
+    /* A leading delimiter too: noise before the frame then never costs the frame. */
+    if (cap < 2) {
         return 0;
     }
-    out[n] = 0;
-    return n + 1;
+    out[0] = 0;
+    n = pfb_cobs_encode(raw, PFB_HEADER_SIZE + plen + PFB_CRC_SIZE, out + 1, cap - 1);
+    if (n == 0 || n + 1 >= cap) {
+        return 0;
+    }
+    out[n + 1] = 0;
+    return n + 2;
 }
 
 static size_t str_field(uint8_t *dst, const char *s)

@@ -216,7 +216,8 @@ static void test_stream_resync(void)
     }
     CHECK((size_t)got == N_GOLDEN);
     CHECK(p.counters.frames_ok == N_GOLDEN);
-    CHECK(p.counters.crc_errors + p.counters.framing_errors == N_GOLDEN);
+    /* two errors per round: the garbage (ended by the torn frame's leading 0x00), the torn frame */
+    CHECK(p.counters.crc_errors + p.counters.framing_errors == 2 * N_GOLDEN);
 }
 
 static void test_oversize_and_bit_flips(void)

@@ -11,6 +11,36 @@ from proteus_edge.report import write_json
 
 
 def register(sub) -> None:
+    e = sub.add_parser("export", help="models -> ONNX (int8) + map -> signed, verifiable bundle",
+                       description="Export both stages to ONNX, quantize stage 1 to int8 on "
+                                   "survey crops, build the map with the exported model, measure "
+                                   "parity and write a bundle.")
+    e.add_argument("--models", type=Path, required=True, help="models folder from `train`")
+    e.add_argument("--data", type=Path, required=True, help="sim output or XHZ dataset root")
+    e.add_argument("--out", type=Path, required=True, help="bundle directory to write")
+    e.add_argument("--precision", default="int8", choices=["int8", "fp16", "fp32"])
+    e.add_argument("--calib-images", type=int, default=256,
+                   help="survey crops for int8 calibration (default 256)")
+    e.add_argument("--quant-method", default="minmax", choices=["minmax", "entropy", "percentile"])
+    e.add_argument("--per-tensor", action="store_true", help="per-tensor weights (default per-channel)")
+    e.add_argument("--reduce-range", action="store_true",
+                   help="7-bit weights, for x86 CPUs without VNNI")
+    e.add_argument("--exclude-op", action="append", default=[], metavar="OP",
+                   help="keep nodes of this op type in float (repeatable)")
+    e.add_argument("--stage1-onnx", type=Path,
+                   help="your own stage-1 VPR model (validated against the contract)")
+    e.add_argument("--camera", type=Path, help="calib.yaml of the robot's perspective camera")
+    e.add_argument("--mount-yaw", type=float, default=0.0,
+                   help="panoramic camera azimuth relative to the robot's forward axis (deg)")
+    e.add_argument("--sign", type=Path, help="ed25519 private key to sign the manifest")
+    e.add_argument("--tar", type=Path, help="also pack the bundle into this reproducible .tar")
+    e.add_argument("--tol-r1", type=float, default=1.0, help="max R@1 loss, points (default 1)")
+    e.add_argument("--tol-stage2", type=float, default=5.0,
+                   help="max stage-2 mean error increase, %% (default 5)")
+    e.add_argument("--threads", type=int, default=2)
+    e.add_argument("--json", help="write the export report (parity, sizes, times) to PATH")
+    e.set_defaults(func=run_export)
+
     k = sub.add_parser("keygen", help="make an ed25519 key pair for signing bundles")
     k.add_argument("key", type=Path, help="private key path; the public key is KEY.pub")
     k.add_argument("--json", help="write a JSON report to PATH")
@@ -45,6 +75,31 @@ def opened_bundle(path: Path):
         with tarfile.open(path) as tar:
             tar.extractall(tmp, filter="data")
         yield Path(tmp)
+
+
+def run_export(args) -> int:
+    from proteus_edge.export.bundle import pack_bundle
+    from proteus_edge.export.main import ExportToleranceError, export
+    from proteus_edge.export.quantize import QuantSettings
+
+    quant = QuantSettings(args.quant_method, not args.per_tensor, args.reduce_range,
+                          exclude_op_types=tuple(args.exclude_op))
+    try:
+        report = export(args.models, args.data, args.out, args.precision, args.calib_images,
+                        args.sign, args.stage1_onnx, quant, args.tol_r1, args.tol_stage2,
+                        args.threads, args.camera, args.mount_yaw,
+                        log=lambda s: print(s, file=sys.stderr))
+    except ExportToleranceError as exc:
+        write_json(args.json, exc.report)
+        raise
+    if args.tar:
+        report["tar"] = str(pack_bundle(args.out, args.tar))
+    write_json(args.json, report)
+    m = report["eval_" + args.precision]["mean_over_decks"]
+    print(f"bundle {args.out}: stage 1 {args.precision}, stage 2 {report['stage2_precision']}, "
+          f"{report['n_reference_crops']} map crops; R@1 {m['r1']:.1f} %, stage-2 mean "
+          f"{m['stage2_mean']:.3f} m ({report['times']['total_s']:.0f} s)")
+    return 0
 
 
 def run_keygen(args) -> int:

@@ -50,6 +50,62 @@ def load_public_key(path: Path):
     return key
 
 
+# The model IO contract the edge runtime speaks (DESIGN.md, "Stage-1 model", "Stage-2 regressor").
+STAGE1_INPUT = "image"                              # float32 [N,3,H,W] RGB 0..1
+STAGE1_OUTPUTS = ("descriptor", "feature")          # [N,D] L2-normalized, [N,F]
+STAGE2_INPUTS = ("query_feature", "ref_features", "ref_positions", "azimuths")
+STAGE2_OUTPUT = "position"                          # [N,2] normalized
+
+
+def _names(entry) -> list[str]:
+    """Names from a contract entry: {"name": spec, …}, [{"name": …}, …], ["name", …] or "name"."""
+    if isinstance(entry, dict):
+        return list(entry)
+    if isinstance(entry, str):
+        return [entry]
+    if isinstance(entry, list):
+        return [e["name"] if isinstance(e, dict) and "name" in e else str(e) for e in entry]
+    return []
+
+
+def check_contract(manifest: dict, where="manifest.json") -> None:
+    """The manifest's contract, crop and normalization are what this runtime speaks; anything
+    else is refused with one line saying which name or field differs."""
+    contract = manifest.get("contract")
+    if not isinstance(contract, dict) or not isinstance(contract.get("stage1"), dict) \
+            or not isinstance(contract.get("stage2"), dict):
+        raise UserError(f"{where}: contract must have 'stage1' and 'stage2' entries")
+    s1, s2 = contract["stage1"], contract["stage2"]
+    inputs = _names(s1.get("input", s1.get("inputs")))
+    if inputs != [STAGE1_INPUT]:
+        raise UserError(f"{where}: stage-1 contract input is {inputs}, this runtime feeds "
+                        f"[{STAGE1_INPUT!r}] (float32 [N,3,H,W] RGB 0..1)")
+    missing = [n for n in STAGE1_OUTPUTS if n not in _names(s1.get("outputs"))]
+    if missing:
+        raise UserError(f"{where}: stage-1 contract lacks output(s) {missing} "
+                        f"(needs {list(STAGE1_OUTPUTS)})")
+    inputs2 = _names(s2.get("inputs"))
+    if sorted(inputs2) != sorted(STAGE2_INPUTS):
+        raise UserError(f"{where}: stage-2 contract inputs are {inputs2}, this runtime feeds "
+                        f"{list(STAGE2_INPUTS)}")
+    if STAGE2_OUTPUT not in _names(s2.get("output", s2.get("outputs"))):
+        raise UserError(f"{where}: stage-2 contract has no {STAGE2_OUTPUT!r} output")
+    crop = manifest.get("crop")
+    try:
+        ok = float(crop["hfov_deg"]) > 0 and int(crop["width"]) > 0 and int(crop["height"]) > 0
+    except (KeyError, TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise UserError(f"{where}: crop must give positive hfov_deg, width and height")
+    norm = manifest.get("coord_norm")
+    try:
+        ok = len(norm["min"]) == 2 and float(norm["scale"]) > 0
+    except (KeyError, TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise UserError(f"{where}: coord_norm must be {{min: [x, y], scale > 0}}")
+
+
 @dataclass(frozen=True)
 class Bundle:
     path: Path
@@ -81,9 +137,11 @@ class Bundle:
         return DeckTable.from_dict(self.manifest["decks"])
 
 
-def load_bundle(path, key: Path | None = None) -> Bundle:
+def load_bundle(path, key: Path | None = None, contract: bool = False) -> Bundle:
     """Verify every file's sha256 and size, the format version, and the signature when a key is
-    given. Any problem is one UserError line naming the file; nothing is half-loaded."""
+    given; with `contract=True` (the runtime) also the model IO contract, crop and coordinate
+    normalization (`check_contract`). Any problem is one UserError line naming the file;
+    nothing is half-loaded."""
     path = Path(path)
     if not path.is_dir():
         raise UserError(f"bundle {path} does not exist or is not a directory "
@@ -121,6 +179,8 @@ def load_bundle(path, key: Path | None = None) -> Bundle:
     for key_name in ("contract", "crop", "coord_norm", "decks"):
         if key_name not in manifest:
             raise UserError(f"{manifest_path}: missing {key_name!r}")
+    if contract:
+        check_contract(manifest, manifest_path)
     sig_path = path / SIGNATURE
     signed, verified = sig_path.is_file(), False
     if key is not None:

@@ -77,3 +77,135 @@ def write_recording(path: Path, n: int = 6, width: int = 512, height: int = 256,
         writer.flush()
     fh.close()
     return payloads
+
+
+# ---------------------------------------------------------------------------- a tiny bundle
+CROP = {"hfov_deg": 120.0, "width": 64, "height": 64}
+DESC_DIM, FEAT_DIM = 32, 16
+
+
+def _stage1_model(path: Path, seed: int = 0) -> None:
+    """A small stage-1 graph honouring the contract: image [N,3,64,64] -> 8x8 average pool ->
+    descriptor = L2norm(flat @ W1) [N,32], feature = flat @ W2 [N,16]."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(seed)
+    flat = 3 * 8 * 8
+    w1 = rng.standard_normal((flat, DESC_DIM)).astype(np.float32)
+    w2 = rng.standard_normal((flat, FEAT_DIM)).astype(np.float32) * 0.1
+    mean = np.full((1, 3, 1, 1), 0.5, np.float32)
+    nodes = [
+        helper.make_node("Sub", ["image", "mean"], ["centred"]),        # normalization inside
+        helper.make_node("AveragePool", ["centred"], ["pooled"], kernel_shape=[8, 8],
+                         strides=[8, 8]),
+        helper.make_node("Flatten", ["pooled"], ["flat"], axis=1),
+        helper.make_node("MatMul", ["flat", "w1"], ["raw"]),
+        helper.make_node("LpNormalization", ["raw"], ["descriptor"], axis=1, p=2),
+        helper.make_node("MatMul", ["flat", "w2"], ["feature"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "stage1_tiny",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, 64, 64])],
+        [helper.make_tensor_value_info("descriptor", TensorProto.FLOAT, ["N", DESC_DIM]),
+         helper.make_tensor_value_info("feature", TensorProto.FLOAT, ["N", FEAT_DIM])],
+        [numpy_helper.from_array(w1, "w1"), numpy_helper.from_array(w2, "w2"),
+         numpy_helper.from_array(mean, "mean")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+
+
+def _stage2_model(path: Path) -> None:
+    """A stand-in stage 2 with the contract's IO: position = weighted mean of the three
+    reference positions (0.5 retrieved, 0.3 previous frame, 0.2 the one before). The features and azimuths
+    enter through a zero-weighted term so they stay live inputs."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    weights = np.array([[[0.5], [0.3], [0.2]]], np.float32)
+    zero = np.zeros((1,), np.float32)
+    nodes = [
+        helper.make_node("Mul", ["ref_positions", "w"], ["weighted"]),
+        helper.make_node("ReduceSum", ["weighted", "axes1"], ["mean"], keepdims=0),
+        helper.make_node("ReduceSum", ["query_feature", "axes1"], ["qsum"], keepdims=1),
+        helper.make_node("ReduceSum", ["azimuths", "axes1"], ["asum"], keepdims=1),
+        helper.make_node("ReduceSum", ["ref_features", "axes12"], ["rsum"], keepdims=0),
+        helper.make_node("Unsqueeze", ["rsum", "axes1"], ["rsum2"]),
+        helper.make_node("Add", ["qsum", "asum"], ["s1"]),
+        helper.make_node("Add", ["s1", "rsum2"], ["s2"]),
+        helper.make_node("Mul", ["s2", "zero"], ["nothing"]),
+        helper.make_node("Add", ["mean", "nothing"], ["position"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "stage2_tiny",
+        [helper.make_tensor_value_info("query_feature", TensorProto.FLOAT, ["N", FEAT_DIM]),
+         helper.make_tensor_value_info("ref_features", TensorProto.FLOAT, ["N", 3, FEAT_DIM]),
+         helper.make_tensor_value_info("ref_positions", TensorProto.FLOAT, ["N", 3, 2]),
+         helper.make_tensor_value_info("azimuths", TensorProto.FLOAT, ["N", 4])],
+        [helper.make_tensor_value_info("position", TensorProto.FLOAT, ["N", 2])],
+        [numpy_helper.from_array(weights, "w"), numpy_helper.from_array(zero, "zero"),
+         numpy_helper.from_array(np.array([1], np.int64), "axes1"),
+         numpy_helper.from_array(np.array([1, 2], np.int64), "axes12")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+
+
+def crop_for_map(pano: np.ndarray, yaw: float) -> np.ndarray:
+    from proteus_edge.calib.equirect import CropSpec, crop
+
+    return crop(pano, CropSpec(float(yaw), 0.0, CROP["hfov_deg"], CROP["width"], CROP["height"]))
+
+
+def build_bundle(out: Path, panos: list[np.ndarray], positions: list[tuple[float, float]],
+                 decks: list[str], yaws=(0, 60, 120, 180, 240, 300)) -> Path:
+    """A complete bundle: the two tiny graphs, a map of every pano's six crops computed with the
+    bundle's own stage 1 (as export does), calib.yaml, and a manifest with sha256s."""
+    import hashlib
+    import onnxruntime as ort
+
+    from proteus_edge.calib.camera import CameraModel, save_calib
+    from proteus_edge.calib.ship import XHZ_DECKS, CoordNorm
+
+    out.mkdir(parents=True, exist_ok=True)
+    _stage1_model(out / "stage1.onnx")
+    _stage2_model(out / "stage2.onnx")
+    sess = ort.InferenceSession(str(out / "stage1.onnx"), providers=["CPUExecutionProvider"])
+    descs, feats, pos, yaw_out, deck_out, ids = [], [], [], [], [], []
+    for i, (pano, xy, deck) in enumerate(zip(panos, positions, decks)):
+        for yaw in yaws:
+            c = crop_for_map(pano, yaw)
+            x = (cv2.cvtColor(c, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0)
+            d, f = sess.run(["descriptor", "feature"], {"image": x.transpose(2, 0, 1)[None]})
+            descs.append(d[0]); feats.append(f[0]); pos.append(xy); yaw_out.append(yaw)
+            deck_out.append(XHZ_DECKS.by_name(deck).index); ids.append(f"{i:06d}@yaw{yaw}")
+    positions_arr = np.asarray(pos, np.float32)
+    norm = CoordNorm.fit(positions_arr)
+    np.savez(out / "map.npz", descriptors=np.asarray(descs, np.float16),
+             features=np.asarray(feats, np.float16), positions=positions_arr,
+             yaw=np.asarray(yaw_out, np.int16), deck=np.asarray(deck_out, np.int8),
+             source_ids=np.asarray(ids))
+    camera = CameraModel("pinhole", 320, 240, [[160.0, 0, 159.5], [0, 160.0, 119.5], [0, 0, 1]],
+                         [0.0, 0.0, 0.0, 0.0], mount_yaw_deg=0.0, mount_pitch_deg=0.0)
+    save_calib(out / "calib.yaml", camera)
+    files = {}
+    for name in ("stage1.onnx", "stage2.onnx", "map.npz", "calib.yaml"):
+        data = (out / name).read_bytes()
+        files[name] = {"sha256": hashlib.sha256(data).hexdigest(), "size": len(data)}
+    manifest = {
+        "format_version": 1, "precision": "fp32",
+        "contract": {
+            "stage1": {"input": {"image": {"dtype": "float32", "shape": ["N", 3, 64, 64]}},
+                       "outputs": {"descriptor": {"shape": ["N", DESC_DIM]},
+                                   "feature": {"shape": ["N", FEAT_DIM]}}},
+            "stage2": {"inputs": {"query_feature": {}, "ref_features": {}, "ref_positions": {},
+                                  "azimuths": {}},
+                       "output": {"position": {"shape": ["N", 2]}}}},
+        "crop": CROP, "coord_norm": norm.to_dict(), "decks": XHZ_DECKS.to_dict(),
+        "calibration": {"pano_yaw_deg": 0.0}, "files": files, "latency_budget_ms": 50,
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    return out

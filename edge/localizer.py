@@ -1,0 +1,364 @@
+"""The two-stage localizer on ONNX Runtime, per the bundle contract (edge/README.md).
+
+Per frame: query crop in the map's geometry (a panorama: the crop at the mount yaw through the
+cached remap tables; a perspective camera: its precomputed undistort-and-reproject tables) ->
+stage 1 (descriptor + feature, one pass) -> exact top-K cosine search (one matrix-vector product
+against the precomputed float32 map matrix) -> deck decision with hysteresis -> stage 2 with the
+rolling two-frame history (features, *estimated* positions, azimuths) -> confidence and status.
+
+Stage-2 inputs, in the paper's order: reference 1 is the retrieved map crop, references 2 and 3
+are the previous frame and the one before it:
+    ref_features  [1,3,F] = [map feature, feature(t-1), feature(t-2)]
+    ref_positions [1,3,2] = [map position, estimate(t-1), estimate(t-2)]   (normalized)
+    azimuths      [1,4]   = [y_q, y_r1 (map crop yaw), y(t-1), y(t-2)]     (degrees)
+Before the history holds two frames the output is the stage-1 (retrieved) position, 'coarse'.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from proteus_edge.calib.equirect import CropSpec, crop_maps
+from proteus_edge.edge.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUTS, STAGE2_OUTPUT,
+                                      Bundle)
+from proteus_edge.errors import UserError
+
+log = logging.getLogger("proteus_edge.edge.localizer")
+
+MAP_KEYS = ("descriptors", "features", "positions", "yaw", "deck", "source_ids")
+
+
+@dataclass
+class LocalizerConfig:
+    top_k: int = 5
+    deck_switch_frames: int = 3     # consecutive frames voting for another deck before it flips
+    place_radius_m: float = 3.0     # references closer than this to the top-1 are "the same place"
+    margin_full: float = 0.05       # similarity margin at which the confidence saturates
+    min_similarity: float = 0.2     # top-1 cosine below this: lost
+    lost_confidence: float = 0.05   # confidence below this: lost
+
+
+@dataclass
+class Estimate:
+    x: float                        # metres, ship frame
+    y: float
+    deck: str | None
+    deck_index: int | None
+    status: str                     # 'ok' | 'coarse' | 'lost'
+    confidence: float
+    reference_id: str               # the retrieved map crop (source id)
+    reference_index: int
+    similarity: float               # cosine of the query to that crop
+    azimuth_deg: float              # the query's boresight azimuth
+    coarse_x: float = math.nan      # the stage-1 position (retrieved crop)
+    coarse_y: float = math.nan
+    deck_switched: bool = False
+    latency_ms: dict = field(default_factory=dict)
+
+
+class DeckVote:
+    """The deck changes only after `switch_frames` consecutive frames vote for the same other
+    deck; one odd frame does not flip it."""
+
+    def __init__(self, switch_frames: int = 3):
+        self.switch_frames = max(1, int(switch_frames))
+        self.current: int | None = None
+        self._candidate: int | None = None
+        self._count = 0
+
+    def update(self, vote: int) -> tuple[int, bool]:
+        """Feed this frame's vote; returns (decided deck, switched now)."""
+        if self.current is None:
+            self.current = vote
+            return vote, False
+        if vote == self.current:
+            self._candidate, self._count = None, 0
+            return self.current, False
+        if vote == self._candidate:
+            self._count += 1
+        else:
+            self._candidate, self._count = vote, 1
+        if self._count >= self.switch_frames:
+            self.current, self._candidate, self._count = vote, None, 0
+            return self.current, True
+        return self.current, False
+
+    def hint(self, deck: int | None) -> None:
+        """A deck given from outside (controller's deck hint): taken at once."""
+        self.current, self._candidate, self._count = deck, None, 0
+
+
+class Localizer:
+    def __init__(self, bundle: Bundle, threads: int = 1, config: LocalizerConfig | None = None,
+                 pano_yaw_deg: float | None = None):
+        import onnxruntime as ort
+
+        self.bundle = bundle
+        self.config = config or LocalizerConfig()
+        m = bundle.manifest
+        self.spec0 = bundle.crop
+        self.norm = bundle.coord_norm
+        self.decks = bundle.decks
+        calibration = m.get("calibration") or {}
+        self.pano_yaw_deg = float(pano_yaw_deg if pano_yaw_deg is not None
+                                  else calibration.get("pano_yaw_deg", 0.0))
+        self.pano_spec = CropSpec(self.pano_yaw_deg, self.spec0.pitch_deg, self.spec0.hfov_deg,
+                                  self.spec0.width, self.spec0.height)
+        self.camera = self._load_camera()
+        self._camera_crops: dict[tuple[int, int], object] = {}
+
+        # --- ONNX Runtime sessions (one thread by default: the edge's one core)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = max(1, int(threads))
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            self.stage1 = ort.InferenceSession(str(bundle.file("stage1.onnx")), opts,
+                                               providers=["CPUExecutionProvider"])
+            self.stage2 = ort.InferenceSession(str(bundle.file("stage2.onnx")), opts,
+                                               providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
+            raise UserError(f"bundle {bundle.path}: ONNX Runtime cannot load the models "
+                            f"({str(exc).splitlines()[0]})") from None
+        self._check_sessions()
+
+        # --- the map: precomputed once, float32 normalized matrix for one matmul per frame
+        self._load_map()
+
+        # --- per-frame buffers, allocated once
+        h, w = self.spec0.height, self.spec0.width
+        self._crop = np.empty((h, w, 3), np.uint8)
+        self._rgb = np.empty((h, w, 3), np.uint8)
+        self._hwc = np.empty((h, w, 3), np.float32)
+        self._input = np.empty((1, 3, h, w), np.float32)
+        self._sims = np.empty(len(self.positions), np.float32)
+        f = self.features.shape[1]
+        self._qf = np.empty((1, f), np.float32)
+        self._rf = np.empty((1, 3, f), np.float32)
+        self._rp = np.empty((1, 3, 2), np.float32)
+        self._az = np.empty((1, 4), np.float32)
+        self.history: collections.deque = collections.deque(maxlen=2)
+        self.deck_vote = DeckVote(self.config.deck_switch_frames)
+        self._warm_up()
+
+    # ------------------------------------------------------------------ loading
+    def _load_camera(self):
+        path = self.bundle.file("calib.yaml")
+        try:
+            from proteus_edge.calib.camera import load_calib
+        except ImportError:
+            return None
+        try:
+            return load_calib(path)[0]
+        except UserError as exc:
+            log.warning("calib.yaml unusable (%s): perspective sources will be refused", exc)
+            return None
+
+    def _check_sessions(self) -> None:
+        where = f"bundle {self.bundle.path}"
+        s1_in = [i.name for i in self.stage1.get_inputs()]
+        s1_out = [o.name for o in self.stage1.get_outputs()]
+        if s1_in != [STAGE1_INPUT]:
+            raise UserError(f"{where}: stage1.onnx inputs are {s1_in}, contract says "
+                            f"[{STAGE1_INPUT!r}]")
+        missing = [n for n in STAGE1_OUTPUTS if n not in s1_out]
+        if missing:
+            raise UserError(f"{where}: stage1.onnx lacks output(s) {missing} (has {s1_out})")
+        shape = self.stage1.get_inputs()[0].shape
+        want = [3, self.spec0.height, self.spec0.width]
+        if len(shape) != 4 or any(isinstance(s, int) and s != v for s, v in zip(shape[1:], want)):
+            raise UserError(f"{where}: stage1.onnx input shape {shape} does not take the "
+                            f"manifest's crop [N, 3, {want[1]}, {want[2]}]")
+        s2_in = sorted(i.name for i in self.stage2.get_inputs())
+        if s2_in != sorted(STAGE2_INPUTS):
+            raise UserError(f"{where}: stage2.onnx inputs are {s2_in}, contract says "
+                            f"{sorted(STAGE2_INPUTS)}")
+        if STAGE2_OUTPUT not in [o.name for o in self.stage2.get_outputs()]:
+            raise UserError(f"{where}: stage2.onnx has no {STAGE2_OUTPUT!r} output")
+
+    def _load_map(self) -> None:
+        path = self.bundle.file("map.npz")
+        try:
+            data = np.load(path, allow_pickle=False)
+            missing = [k for k in MAP_KEYS if k not in data.files]
+            if missing:
+                raise UserError(f"{path}: map lacks {missing}")
+            desc = np.asarray(data["descriptors"], np.float32)
+            feats = np.asarray(data["features"], np.float32)
+            pos = np.asarray(data["positions"], np.float64)
+            yaw = np.asarray(data["yaw"], np.float32)
+            deck = np.asarray(data["deck"], np.int64)
+            ids = [str(s) for s in data["source_ids"]]
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{path}: cannot read the map ({exc})") from None
+        m = len(desc)
+        if m == 0 or desc.ndim != 2 or feats.shape[0] != m or pos.shape != (m, 2) or \
+                len(yaw) != m or len(deck) != m or len(ids) != m:
+            raise UserError(f"{path}: map arrays disagree in length (descriptors {desc.shape}, "
+                            f"features {feats.shape}, positions {pos.shape})")
+        known = {d.index for d in self.decks.decks}
+        unknown = sorted(set(np.unique(deck).tolist()) - known)
+        if unknown:
+            raise UserError(f"{path}: map deck index(es) {unknown} are not in the manifest's "
+                            "deck table")
+        norms = np.linalg.norm(desc, axis=1, keepdims=True)
+        self.descriptors = np.ascontiguousarray(desc / np.maximum(norms, 1e-12))
+        self.features = np.ascontiguousarray(feats)
+        self.positions = pos
+        self.positions_norm = self.norm.normalize(pos).astype(np.float32)
+        self.yaw = yaw
+        self.deck_index = deck
+        self.source_ids = ids
+        self._deck_names = {d.index: d.name for d in self.decks.decks}
+
+    def _warm_up(self) -> None:
+        """One stage-1 and one stage-2 pass: checks the output sizes against the map, and takes
+        ONNX Runtime's first-run cost out of the first real frame."""
+        self._input.fill(0.5)
+        desc, feat = self.stage1.run(list(STAGE1_OUTPUTS), {STAGE1_INPUT: self._input})
+        where = f"bundle {self.bundle.path}"
+        if desc.shape != (1, self.descriptors.shape[1]):
+            raise UserError(f"{where}: stage1 descriptor is {list(desc.shape)}, the map's "
+                            f"descriptors are [M, {self.descriptors.shape[1]}]")
+        if feat.shape != (1, self.features.shape[1]):
+            raise UserError(f"{where}: stage1 feature is {list(feat.shape)}, the map's "
+                            f"features are [M, {self.features.shape[1]}]")
+        self._qf[:] = feat
+        self._rf[:] = feat[:, None, :]
+        self._rp.fill(0.0)
+        self._az.fill(0.0)
+        out = self._run_stage2()
+        if out.shape != (1, 2):
+            raise UserError(f"{where}: stage2 position is {list(out.shape)}, expected [N, 2]")
+
+    # ------------------------------------------------------------------ per frame
+    def reset(self) -> None:
+        self.history.clear()
+
+    def deck_hint(self, deck_index: int | None) -> None:
+        self.deck_vote.hint(deck_index)
+        self.history.clear()
+
+    def make_query(self, frame) -> tuple[np.ndarray, float]:
+        """The frame in the map's crop geometry (into a reused buffer) and its azimuth."""
+        import cv2
+
+        image = frame.image
+        if frame.kind == "pano":
+            h, w = image.shape[:2]
+            map1, map2 = crop_maps(self.pano_spec, w, h)      # cached per pano size
+            cv2.remap(image, map1, map2, interpolation=cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_WRAP, dst=self._crop)
+            azimuth = self.pano_yaw_deg if frame.azimuth_deg is None else frame.azimuth_deg
+            return self._crop, azimuth
+        if (image.shape[1], image.shape[0]) == (self.spec0.width, self.spec0.height) and \
+                self.camera is None:
+            # already a map-style crop (e.g. a replay of dataset crops)
+            return image, 0.0 if frame.azimuth_deg is None else frame.azimuth_deg
+        if self.camera is None:
+            raise UserError("a perspective frame needs the camera calibration (calib.yaml in "
+                            "the bundle) to be reprojected to the map's crop")
+        size = (image.shape[1], image.shape[0])
+        cam_crop = self._camera_crops.get(size)
+        if cam_crop is None:
+            from proteus_edge.calib.camera import undistort_to_crop
+
+            if size != (self.camera.width, self.camera.height):
+                raise UserError(f"camera image is {size[0]}x{size[1]} but calib.yaml is for "
+                                f"{self.camera.width}x{self.camera.height}")
+            cam_crop = self._camera_crops[size] = undistort_to_crop(self.camera, self.spec0)
+        cam_crop.apply(image, out=self._crop)
+        azimuth = cam_crop.spec.yaw_deg if frame.azimuth_deg is None else frame.azimuth_deg
+        return self._crop, azimuth
+
+    def _run_stage2(self) -> np.ndarray:
+        return self.stage2.run([STAGE2_OUTPUT], {"query_feature": self._qf,
+                                                 "ref_features": self._rf,
+                                                 "ref_positions": self._rp,
+                                                 "azimuths": self._az})[0]
+
+    def localize(self, frame) -> Estimate:
+        import cv2
+
+        cfg = self.config
+        t0 = time.perf_counter()
+        crop, azimuth = self.make_query(frame)
+        cv2.cvtColor(crop, cv2.COLOR_BGR2RGB, dst=self._rgb)
+        np.multiply(self._rgb, np.float32(1.0 / 255.0), out=self._hwc)
+        self._input[0] = self._hwc.transpose(2, 0, 1)
+        t1 = time.perf_counter()
+
+        desc, feat = self.stage1.run(list(STAGE1_OUTPUTS), {STAGE1_INPUT: self._input})
+        t2 = time.perf_counter()
+
+        q = desc[0].astype(np.float32, copy=False)
+        np.dot(self.descriptors, q / max(float(np.linalg.norm(q)), 1e-12), out=self._sims)
+        k = min(cfg.top_k, len(self._sims))
+        top = np.argpartition(-self._sims, k - 1)[:k] if k < len(self._sims) else \
+            np.arange(len(self._sims))
+        top = top[np.argsort(-self._sims[top])]
+        top_sims = self._sims[top]
+        t3 = time.perf_counter()
+
+        # Deck: the top-1 votes; the decided deck picks the best reference on it.
+        deck, switched = self.deck_vote.update(int(self.deck_index[top[0]]))
+        if switched:
+            self.history.clear()        # the history's positions belong to the other deck
+        on_deck = top[self.deck_index[top] == deck]
+        ref = int(on_deck[0]) if len(on_deck) else int(top[0])
+        sim = float(self._sims[ref])
+        confidence = self._confidence(ref, top, top_sims) if len(on_deck) else 0.0
+        coarse = self.positions[ref]
+
+        status = "coarse"
+        position = coarse
+        if sim < cfg.min_similarity or confidence < cfg.lost_confidence:
+            status = "lost"
+        elif len(self.history) == 2:
+            self._qf[0] = feat[0]
+            self._rf[0, 0] = self.features[ref]
+            self._rp[0, 0] = self.positions_norm[ref]
+            self._az[0, 0] = azimuth
+            self._az[0, 1] = self.yaw[ref]
+            for slot, (h_feat, h_pos, h_az) in zip((1, 2), reversed(self.history)):
+                self._rf[0, slot] = h_feat
+                self._rp[0, slot] = h_pos
+                self._az[0, slot + 1] = h_az
+            out = self._run_stage2()[0]
+            if np.all(np.isfinite(out)):
+                position = self.norm.denormalize(out.astype(np.float64))
+                status = "ok"
+        t4 = time.perf_counter()
+
+        if status == "lost":
+            self.history.clear()          # the history must hold trusted estimates
+        else:
+            self.history.append((feat[0].copy(),
+                                 self.norm.normalize(position).astype(np.float32), azimuth))
+        return Estimate(
+            x=float(position[0]), y=float(position[1]), deck=self._deck_names.get(deck),
+            deck_index=deck, status=status, confidence=confidence,
+            reference_id=self.source_ids[ref], reference_index=ref, similarity=sim,
+            azimuth_deg=float(azimuth), coarse_x=float(coarse[0]), coarse_y=float(coarse[1]),
+            deck_switched=switched,
+            latency_ms={"crop": (t1 - t0) * 1e3, "stage1": (t2 - t1) * 1e3,
+                        "retrieval": (t3 - t2) * 1e3, "stage2": (t4 - t3) * 1e3,
+                        "localize": (t4 - t0) * 1e3})
+
+    def _confidence(self, ref: int, top: np.ndarray, top_sims: np.ndarray) -> float:
+        """How much better the chosen place matches than the best *other* place: the margin of
+        its similarity over the best top-K reference farther than `place_radius_m` (or on
+        another deck), scaled to [0, 1], times the similarity itself."""
+        cfg = self.config
+        d = np.hypot(*(self.positions[top] - self.positions[ref]).T)
+        other = (d > cfg.place_radius_m) | (self.deck_index[top] != self.deck_index[ref])
+        rival = float(top_sims[other][0]) if other.any() else float(top_sims[-1]) - cfg.margin_full
+        margin = float(self._sims[ref]) - rival
+        return float(np.clip(margin / cfg.margin_full, 0.0, 1.0) *
+                     np.clip(self._sims[ref], 0.0, 1.0))

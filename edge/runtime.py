@@ -1,0 +1,401 @@
+"""The 5 Hz loop: capture thread (latest frame wins) -> localizer -> MCAP log, serial, MAVLink.
+
+- A capture thread pulls frames from the source (decode, pacing) and keeps only the newest one;
+  a frame replaced before the loop took it is dropped and counted. At `--speed max` the capture
+  thread hands over every frame instead (lockstep, nothing dropped): as fast as possible.
+- The loop takes at most `rate` frames per second of the source's time (`rate * speed` per
+  wall-clock second for a replay at ×speed) on the monotonic clock.
+- Per-stage latency (decode, queue wait, crop, stage1, retrieval, stage2, output) and end-to-end
+  latency (from the frame leaving the decoder to its pose being queued on every output).
+- SIGINT/SIGTERM set a stop flag: the loop ends, the log is finalized, the serial port closed.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import resource
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from proteus_edge.edge import topics
+from proteus_edge.errors import UserError
+
+log = logging.getLogger("proteus_edge.edge.runtime")
+
+GAP_S = 1.0                    # no frame for this long: a camera gap (counted, logged)
+DIAGNOSTICS_PERIOD_S = 1.0
+STAGES = ("decode", "wait", "crop", "stage1", "retrieval", "stage2", "output", "e2e")
+
+
+@dataclass
+class RunStats:
+    processed: int = 0
+    dropped_stale: int = 0          # frames replaced by a newer one before the loop took them
+    failed: int = 0                 # frames the localizer could not process (logged, skipped)
+    gaps: int = 0
+    status: dict = field(default_factory=lambda: {"ok": 0, "coarse": 0, "lost": 0})
+    latencies: dict = field(default_factory=lambda: {s: [] for s in STAGES})
+    errors: dict = field(default_factory=dict)   # deck -> list of metres (ground truth known)
+    deck_correct: int = 0
+    deck_known: int = 0
+
+
+class _Capture(threading.Thread):
+    """Pulls frames from the source; keeps the newest (or hands each over in lockstep)."""
+
+    def __init__(self, source, lockstep: bool, stats: RunStats):
+        super().__init__(name="capture", daemon=True)
+        self.source = source
+        self.lockstep = lockstep
+        self.stats = stats
+        self.cond = threading.Condition()
+        self.slot = None             # (frame, t_ready, decode_s)
+        self.ended = False
+        self.error: BaseException | None = None
+        self.stop = False
+
+    def run(self) -> None:
+        try:
+            it = iter(self.source)
+            while not self.stop:
+                t = time.perf_counter()
+                try:
+                    frame = next(it)
+                except StopIteration:
+                    break
+                decode_s = time.perf_counter() - t
+                with self.cond:
+                    if self.lockstep:
+                        while self.slot is not None and not self.stop:
+                            self.cond.wait(0.1)
+                    elif self.slot is not None:
+                        self.stats.dropped_stale += 1     # latest frame wins
+                    self.slot = (frame, time.perf_counter(), decode_s)
+                    self.cond.notify_all()
+        except BaseException as exc:  # a source error ends the run with its message
+            self.error = exc
+        finally:
+            with self.cond:
+                self.ended = True
+                self.cond.notify_all()
+
+    def take(self, timeout: float):
+        """The newest frame, waiting up to `timeout`; None on timeout or end of source."""
+        with self.cond:
+            end = time.monotonic() + timeout
+            while self.slot is None and not self.ended:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return None
+                self.cond.wait(left)
+            item, self.slot = self.slot, None
+            self.cond.notify_all()
+            return item
+
+
+class Runtime:
+    def __init__(self, localizer, source, log_writer=None, serial=None, mavlink=None,
+                 rate: float = 5.0, speed: float | None = 1.0, max_frames: int | None = None,
+                 thumbnail_hz: float = 0.0, bundle_id: str = ""):
+        self.localizer = localizer
+        self.source = source
+        self.log = log_writer
+        self.serial = serial
+        self.mavlink = mavlink
+        self.rate = rate
+        self.speed = speed
+        self.max_frames = max_frames
+        self.thumbnail_hz = thumbnail_hz
+        self.bundle_id = bundle_id
+        self.stats = RunStats()
+        self.stop_event = threading.Event()
+        self.wall_s = 0.0
+        self.paused = False
+
+    # ------------------------------------------------------------------ outputs
+    def link_changed(self, event: dict) -> None:
+        if self.log is not None:
+            self.log.json(topics.SERIAL_LINK, time.time_ns(), event)
+
+    def _emit(self, frame, est, latency: dict) -> None:
+        t_ns = frame.t_ns
+        lost = est.status == "lost"
+        if self.log is not None:
+            self.log.pose(t_ns, est.x, est.y, None)
+            self.log.json(topics.EST_DECK, t_ns, {"deck": est.deck, "deck_index": est.deck_index,
+                                                  "switched": est.deck_switched})
+            status = {"status": est.status, "confidence": round(est.confidence, 4),
+                      "x": est.x, "y": est.y, "deck": est.deck, "frame_seq": frame.seq,
+                      "reference_id": est.reference_id, "similarity": round(est.similarity, 4),
+                      "coarse_x": est.coarse_x, "coarse_y": est.coarse_y,
+                      "azimuth_deg": est.azimuth_deg,
+                      "latency_ms": {k: round(v, 3) for k, v in latency.items()}}
+            truth = frame.ground_truth
+            if truth is not None:
+                status["error_m"] = math.hypot(est.x - truth.x, est.y - truth.y)
+                status["truth_deck"] = truth.deck
+                self.log.ground_truth(t_ns, truth)
+            self.log.json(topics.EST_STATUS, t_ns, status)
+        t_us = max(0, t_ns // 1000)
+        if self.serial is not None and not self.paused:
+            self.serial.send_pose(t_us, est.x, est.y, est.deck_index, None, est.confidence,
+                                  est.status, latency.get("localize", 0.0))
+            from proteus_edge.firmware_bridge.protocol import State
+            self.serial.state = State.LOST if lost else State.TRACKING
+        if self.mavlink is not None:
+            from proteus_edge.firmware_bridge.protocol import Pose
+            try:
+                self.mavlink.send(Pose(t_us=t_us, x=est.x, y=est.y, deck=est.deck_index,
+                                       heading_deg=None, confidence=est.confidence,
+                                       status=est.status, latency_ms=latency.get("localize", 0)))
+            except OSError as exc:     # a UDP peer gone, a serial autopilot unplugged
+                log.warning("MAVLink send failed: %s", exc)
+
+    def _diagnostics(self, now_ns: int) -> None:
+        if self.log is None:
+            return
+        diag = {"processed": self.stats.processed, "dropped_stale": self.stats.dropped_stale,
+                "failed": self.stats.failed, "gaps": self.stats.gaps,
+                "source": self.source.stats.to_dict(), "status": dict(self.stats.status)}
+        if self.serial is not None:
+            diag["serial"] = self.serial.snapshot()
+        self.log.json(topics.DIAGNOSTICS, now_ns, diag)
+
+    def _handle_commands(self) -> None:
+        if self.serial is None:
+            return
+        from proteus_edge.firmware_bridge import protocol as p
+
+        for cmd in self.serial.poll_commands():
+            result = p.AckResult.OK
+            if isinstance(cmd, p.ResetHistory):
+                self.localizer.reset()
+            elif isinstance(cmd, p.DeckHint):
+                deck = getattr(cmd, "deck", None)
+                self.localizer.deck_hint(deck)
+            elif isinstance(cmd, p.SetRate):
+                # 0 Hz pauses the pose output (heartbeats go on); localization keeps running
+                self.paused = cmd.hz == 0
+                if cmd.hz > 0:
+                    self.rate = float(cmd.hz)
+                self.serial.state = p.State.PAUSED if self.paused else p.State.TRACKING
+            else:
+                result = p.AckResult.UNSUPPORTED
+            try:
+                self.serial.send(p.Ack.for_command(cmd, result))
+            except ValueError:
+                pass
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> RunStats:
+        lockstep = self.speed is None
+        capture = _Capture(self.source, lockstep, self.stats)
+        capture.start()
+        start = time.monotonic()
+        next_allowed = start
+        last_frame = start
+        last_diag = start
+        last_thumb = -math.inf
+        in_gap = False
+        try:
+            while not self.stop_event.is_set():
+                if self.max_frames is not None and self.stats.processed >= self.max_frames:
+                    break
+                now = time.monotonic()
+                if not lockstep and now < next_allowed:
+                    self.stop_event.wait(next_allowed - now)
+                    continue
+                item = capture.take(timeout=0.2)
+                now = time.monotonic()
+                if self.log is not None:
+                    self.log.tick()
+                if now - last_diag >= DIAGNOSTICS_PERIOD_S:
+                    last_diag = now
+                    self._diagnostics(time.time_ns())
+                self._handle_commands()
+                if item is None:
+                    if capture.ended:
+                        break
+                    if not in_gap and now - last_frame > GAP_S:
+                        in_gap = True
+                        self.stats.gaps += 1
+                        log.warning("camera gap: no frame for %.1f s", now - last_frame)
+                    continue
+                in_gap = False
+                last_frame = now
+                frame, t_ready, decode_s = item
+                period = 1.0 / (self.rate * (self.speed or 1.0))
+                next_allowed = now + period
+                t_take = time.perf_counter()
+                try:
+                    est = self.localizer.localize(frame)
+                except UserError as exc:
+                    self.stats.failed += 1
+                    log.warning("frame %d skipped: %s", frame.seq, exc)
+                    continue
+                t_loc = time.perf_counter()
+                latency = dict(est.latency_ms)
+                self._emit(frame, est, latency)
+                if self.thumbnail_hz > 0 and self.log is not None and \
+                        now - last_thumb >= 1.0 / self.thumbnail_hz:
+                    last_thumb = now
+                    self._thumbnail(frame)
+                t_out = time.perf_counter()
+                self._account(frame, est, latency, decode_s, t_take - t_ready, t_out - t_loc,
+                              t_out - t_ready + decode_s)
+        finally:
+            capture.stop = True
+            self.source.close()
+            with capture.cond:
+                capture.cond.notify_all()
+            capture.join(timeout=2.0)
+            self.wall_s = time.monotonic() - start
+            self._diagnostics(time.time_ns())
+        if capture.error is not None and not isinstance(capture.error, KeyboardInterrupt):
+            if isinstance(capture.error, UserError):
+                raise capture.error
+            raise UserError(f"source {self.source.spec} failed: {capture.error}") from None
+        return self.stats
+
+    def _thumbnail(self, frame) -> None:
+        import cv2
+
+        img = frame.image
+        scale = 320.0 / max(img.shape[1], 1)
+        small = cv2.resize(img, (320, max(1, int(img.shape[0] * scale))),
+                           interpolation=cv2.INTER_AREA)
+        ok, buf = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, 70])
+        if ok:
+            self.log.thumbnail(frame.t_ns, buf.tobytes())
+
+    def _account(self, frame, est, latency, decode_s, wait_s, output_s, e2e_s) -> None:
+        s = self.stats
+        s.processed += 1
+        s.status[est.status] = s.status.get(est.status, 0) + 1
+        lat = s.latencies
+        lat["decode"].append(decode_s * 1e3)
+        lat["wait"].append(wait_s * 1e3)
+        for k in ("crop", "stage1", "retrieval", "stage2"):
+            lat[k].append(latency[k])
+        lat["output"].append(output_s * 1e3)
+        lat["e2e"].append(e2e_s * 1e3)
+        truth = frame.ground_truth
+        if truth is not None:
+            deck = truth.deck or "?"
+            s.errors.setdefault(deck, []).append(math.hypot(est.x - truth.x, est.y - truth.y))
+            if truth.deck is not None:
+                s.deck_known += 1
+                s.deck_correct += int(truth.deck == est.deck)
+
+    # ------------------------------------------------------------------ report
+    def report(self) -> dict:
+        s = self.stats
+
+        def pct(values, q):
+            return float(np.percentile(values, q)) if values else None
+
+        stages = {k: {"p50_ms": pct(v, 50), "p99_ms": pct(v, 99), "mean_ms":
+                      float(np.mean(v)) if v else None} for k, v in s.latencies.items()}
+        accuracy = {deck: {"frames": len(v), "mean_m": float(np.mean(v)),
+                           "p90_m": float(np.percentile(v, 90))}
+                    for deck, v in sorted(s.errors.items())}
+        report = {
+            "bundle": str(self.localizer.bundle.path), "bundle_id": self.bundle_id,
+            "source": self.source.spec, "rate_hz": self.rate,
+            "speed": "max" if self.speed is None else self.speed,
+            "processed": s.processed, "dropped_stale": s.dropped_stale, "failed": s.failed,
+            "camera_gaps": s.gaps, "source_stats": self.source.stats.to_dict(),
+            "status": s.status, "wall_s": self.wall_s,
+            "throughput_fps": s.processed / self.wall_s if self.wall_s > 0 else None,
+            "e2e_p50_ms": stages["e2e"]["p50_ms"], "e2e_p99_ms": stages["e2e"]["p99_ms"],
+            "stages": stages, "accuracy": accuracy,
+            "deck_accuracy": s.deck_correct / s.deck_known if s.deck_known else None,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        }
+        if self.serial is not None:
+            report["serial"] = self.serial.snapshot()
+        if self.log is not None:
+            report["log"] = str(self.log.path)
+            report["log_messages"] = self.log.messages
+        return report
+
+
+# ---------------------------------------------------------------------- the command
+def run_from_args(args) -> int:
+    from proteus_edge.edge.bundle import load_bundle
+    from proteus_edge.edge.localizer import Localizer
+    from proteus_edge.edge.sources import min_pano_width_for_crop, open_source, parse_speed
+    from proteus_edge.report import write_json
+
+    if args.rate <= 0:
+        raise UserError("--rate must be positive (Hz)")
+    if args.threads < 1:
+        raise UserError("--threads must be at least 1")
+    speed = parse_speed(args.speed)
+    bundle_path = args.bundle
+    if not os.path.isdir(bundle_path):
+        hint = " (build the demo bundle with `make demo`)" if bundle_path.rstrip("/") == \
+            "demo-out/bundle" else ""
+        raise UserError(f"bundle {bundle_path} does not exist{hint}; pass --bundle DIR")
+    bundle = load_bundle(bundle_path, key=args.key, contract=True)
+    localizer = Localizer(bundle, threads=args.threads, pano_yaw_deg=args.yaw)
+    spec = bundle.crop
+    source = open_source(args.source, speed=speed,
+                         min_pano_width=min_pano_width_for_crop(spec.width, spec.hfov_deg))
+
+    log_writer = serial = mavlink = None
+    runtime = None
+    try:
+        if args.log:
+            from proteus_edge.edge.mcap_log import McapLog
+            log_writer = McapLog(args.log, thumbnails=args.thumbnails > 0)
+        runtime = Runtime(localizer, source, log_writer, None, None, rate=args.rate, speed=speed,
+                          max_frames=args.max_frames, thumbnail_hz=args.thumbnails,
+                          bundle_id=bundle.id)
+        if args.serial:
+            from proteus_edge import __version__
+            from proteus_edge.edge.serial_out import SerialFeed
+            serial = SerialFeed(args.serial, software_version=__version__,
+                                bundle_version=bundle.id, on_link_change=runtime.link_changed)
+            runtime.serial = serial
+        if args.mavlink:
+            try:
+                from proteus_edge.firmware_bridge.mavlink import MavlinkOutput
+            except ImportError as exc:
+                raise UserError(f"--mavlink needs pymavlink: pip install proteus-edge[mavlink] "
+                                f"({exc})") from None
+            mavlink = MavlinkOutput(args.mavlink, deck_y_offsets={
+                d.index: d.y_offset for d in bundle.decks.decks})
+            runtime.mavlink = mavlink
+
+        def stop(signum, _frame):
+            runtime.stop_event.set()
+
+        old = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            runtime.run()
+        finally:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
+    finally:
+        if serial is not None:
+            serial.close()
+        if mavlink is not None:
+            mavlink.close()
+        if log_writer is not None:
+            log_writer.close()
+    report = runtime.report()
+    write_json(args.json, report)
+    acc = " ".join(f"{d}: mean {a['mean_m']:.2f} m p90 {a['p90_m']:.2f} m"
+                   for d, a in report["accuracy"].items())
+    print(f"processed {report['processed']} frames in {report['wall_s']:.1f} s "
+          f"(dropped {report['dropped_stale']} stale, {report['source_stats']['decode_failures']} "
+          f"undecodable, {report['failed']} failed); status {report['status']}; "
+          f"e2e p50 {report['e2e_p50_ms'] or 0:.1f} ms p99 {report['e2e_p99_ms'] or 0:.1f} ms"
+          + (f"; {acc}" if acc else ""))
+    return 0

@@ -1,0 +1,155 @@
+"""`proteus-edge run` end to end: a replay through the loop into the MCAP log (read by both
+readers) and over a pseudo-terminal, latest-frame-wins at real time, SIGTERM stops cleanly."""
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tty
+
+import pytest
+from mcap.reader import make_reader
+
+from edge_testkit import build_bundle, pano_image, truth_xy, write_recording
+from proteus_edge.edge import topics
+from proteus_edge.firmware_bridge import protocol
+
+N = 12
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """A recording of N frames (one corrupt) and a bundle mapped from the same panoramas."""
+    root = tmp_path_factory.mktemp("run")
+    rec = root / "rec.mcap"
+    write_recording(rec, n=N, corrupt={5})
+    bundle = build_bundle(root / "bundle", [pano_image(i) for i in range(N)],
+                          [truth_xy(i) for i in range(N)], ["L2"] * N)
+    return rec, bundle
+
+
+def _run(args, **kw):
+    return subprocess.run([sys.executable, "-m", "proteus_edge", "run", *args],
+                          capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PROTEUS_NO_PROGRESS="1"), **kw)
+
+
+def _messages(path):
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        return [(c.topic, m) for _, c, m in reader.iter_messages()]
+
+
+def test_replay_into_the_log_and_the_report(scene, tmp_path, mcap_check):
+    rec, bundle = scene
+    log, report = tmp_path / "out.mcap", tmp_path / "report.json"
+    result = _run(["--bundle", str(bundle), "--source", str(rec), "--speed", "max",
+                   "--log", str(log), "--json", str(report)])
+    assert result.returncode == 0, result.stderr
+    r = json.loads(report.read_text())
+    assert r["processed"] == N - 1 and r["source_stats"]["decode_failures"] == 1
+    assert r["dropped_stale"] == 0                    # max speed: lockstep, nothing dropped
+    assert r["status"] == {"ok": N - 3, "coarse": 2, "lost": 0}
+    assert r["accuracy"]["L2"]["frames"] == N - 1 and r["deck_accuracy"] == 1.0
+    assert set(r["stages"]) >= {"decode", "crop", "stage1", "retrieval", "stage2", "e2e"}
+    assert r["e2e_p99_ms"] >= r["e2e_p50_ms"] > 0
+    msgs = _messages(log)
+    status = [json.loads(m.data) for t, m in msgs if t == topics.EST_STATUS]
+    assert [s["frame_seq"] for s in status] == list(range(N - 1))
+    assert status[0]["reference_id"] == "000000@yaw0" and status[0]["error_m"] == pytest.approx(0, abs=1e-3)
+    assert sum(t == topics.LOG_GROUND_TRUTH_POSE for t, _ in msgs) == N - 1
+    assert any(t == topics.DIAGNOSTICS for t, _ in msgs)
+    rust = mcap_check(log)
+    assert rust["ok"] and rust["summary_present"]
+    assert rust["topics"][topics.EST_POSE] == N - 1 and rust["topics"][topics.EST_STATUS] == N - 1
+
+
+def test_real_time_latest_frame_wins(scene, tmp_path):
+    rec, bundle = scene
+    fast = tmp_path / "fast.mcap"
+    write_recording(fast, n=30, period_ns=50_000_000)       # a 20 Hz camera for 1.5 s
+    report = tmp_path / "r.json"
+    result = _run(["--bundle", str(bundle), "--source", str(fast), "--speed", "1",
+                   "--rate", "5", "--json", str(report)])
+    assert result.returncode == 0, result.stderr
+    r = json.loads(report.read_text())
+    assert 4 <= r["processed"] <= 11                       # ~5 Hz of 1.5 s, not 20 Hz
+    assert r["dropped_stale"] >= 30 - r["processed"] - 2   # the rest were dropped, counted
+    assert r["wall_s"] >= 1.3                              # paced at real time
+
+
+def test_serial_feed_gets_one_pose_per_processed_frame(scene, tmp_path):
+    rec, bundle = scene
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    received, stop = [], threading.Event()
+    decoder = protocol.StreamDecoder()
+
+    def reader():
+        while not stop.is_set():
+            r, _, _ = select.select([master], [], [], 0.05)
+            if r:
+                try:
+                    received.extend(decoder.feed(os.read(master, 4096)))
+                except OSError:
+                    return
+
+    thread = threading.Thread(target=reader, daemon=True)
+    thread.start()
+    log = tmp_path / "serial.mcap"
+    try:
+        result = _run(["--bundle", str(bundle), "--source", str(rec), "--speed", "max",
+                       "--log", str(log), "--serial", os.ttyname(slave)])
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        thread.join(2)
+        os.close(master)
+        os.close(slave)
+    assert result.returncode == 0, result.stderr
+    poses = [m for m in received if isinstance(m, protocol.Pose)]
+    assert any(isinstance(m, protocol.Heartbeat) for m in received)
+    status = [json.loads(m.data) for t, m in _messages(log) if t == topics.EST_STATUS]
+    assert len(poses) == len(status) == N - 1
+    for pose, s in zip(poses, status):
+        assert pose.deck == 2 and s["deck"] == "L2"
+        assert pose.x == pytest.approx(s["x"], abs=1e-3) and pose.y == pytest.approx(s["y"], abs=1e-3)
+        assert pose.status.value == s["status"]
+    links = [json.loads(m.data) for t, m in _messages(log) if t == topics.SERIAL_LINK]
+    assert links and links[0]["state"] == "open"
+
+
+def test_sigterm_stops_cleanly_with_a_finished_log(scene, tmp_path):
+    rec, bundle = scene
+    long = tmp_path / "long.mcap"
+    write_recording(long, n=100, period_ns=100_000_000)    # 10 s at real time
+    log, report = tmp_path / "t.mcap", tmp_path / "t.json"
+    proc = subprocess.Popen([sys.executable, "-m", "proteus_edge", "run", "--bundle", str(bundle),
+                             "--source", str(long), "--log", str(log), "--json", str(report)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    r = json.loads(report.read_text())
+    assert 2 <= r["processed"] < 100
+    with open(log, "rb") as fh:                       # finalized: the default reader takes it
+        summary = make_reader(fh).get_summary()
+    assert summary.statistics.channel_message_counts  # summary present
+    assert sum(1 for t, _ in _messages(log) if t == topics.EST_POSE) == r["processed"]
+
+
+def test_bad_bundle_and_source_are_refused_at_start(scene, tmp_path):
+    rec, bundle = scene
+    r = _run(["--bundle", str(tmp_path / "none"), "--source", str(rec)])
+    assert r.returncode == 2 and "does not exist" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = _run(["--bundle", str(bundle), "--source", str(tmp_path / "nope.mcap")])
+    assert r.returncode == 2 and "no such MCAP file" in r.stderr
+    r = _run(["--source", str(rec)], cwd=tmp_path)     # default bundle not built yet
+    assert r.returncode == 2 and "make demo" in r.stderr

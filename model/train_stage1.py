@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from proteus_edge.model.aggregation import GeM, NetVLAD, init_linear_pca, l2n
+from proteus_edge.model.aggregation import NetVLAD, init_linear_pca
 from proteus_edge.model.data import CropTable, positives_mask
 from proteus_edge.model.encode import SplitStage1, cached_activations, descriptors_features
 from proteus_edge.model.metrics import recall_at, retrieve
@@ -144,7 +144,7 @@ def finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log) -
             loss.backward()
             opt.step()
             sched.step()
-            epoch_loss.append(float(loss))
+            epoch_loss.append(float(loss.detach()))
         losses.append(float(np.mean(epoch_loss)))
         r1 = val_recall(split, acts, table)
         report["val_r1_by_epoch"].append(r1)

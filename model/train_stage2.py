@@ -165,7 +165,7 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
             loss.backward()
             opt.step()
             sched.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         report["loss_by_epoch"].append(float(np.mean(losses)))
         if val is not None:
             q, r1, r2, r3 = val

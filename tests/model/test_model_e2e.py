@@ -1,0 +1,87 @@
+"""End to end on the tiny fixture dataset: `proteus-edge train` then `proteus-edge eval` under
+the three protocols; the models folder satisfies the export/edge contract."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from proteus_edge.cli import main as cli
+from proteus_edge.model.stage1 import load_stage1
+from proteus_edge.model.stage2 import load_stage2
+from proteus_edge.xhz import XHZDataset
+
+pytestmark = pytest.mark.slow   # ~45 s: trains both stages on the tiny fixture
+
+FIELDS = ("n", "r1", "r5", "stage1_mean", "stage1_p90", "stage2_mean", "stage2_p90",
+          "extrap_mean", "extrap_p90", "pinit_mean", "pinit_p90")
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_xhz, tmp_path_factory):
+    out = tmp_path_factory.mktemp("models")
+    cache = out / "cache"
+    rc = cli(["train", "--data", str(tiny_xhz), "--out", str(out / "M"), "--input-size", "64",
+              "--s1-epochs", "1", "--s1-anchors", "96", "--epochs", "2", "--cache", str(cache),
+              "--json", str(out / "train.json")])
+    assert rc == 0
+    return tiny_xhz, out / "M", cache, out
+
+
+def test_models_folder_contract(trained):
+    data, M, _, out = trained
+    s1 = json.loads((M / "stage1.json").read_text())
+    s2 = json.loads((M / "stage2.json").read_text())
+    assert s1["descriptor_dim"] == 512 and s1["feature_dim"] == 2560 and s1["mode"] == "tra"
+    assert s1["input_size"] == [64, 64] and s1["normalization"] == "inside"
+    assert s2["tau"] == 10.0 and s2["ablate"] is None and s2["feature_dim"] == 2560
+    report = json.loads((M / "train_report.json").read_text())
+    assert report == json.loads((out / "train.json").read_text())
+    assert len(report["stage1"]["val_r1_by_epoch"]) == 2
+    assert len(report["stage2"]["val_mean_m_by_epoch"]) == 2
+    m1, m2 = load_stage1(M), load_stage2(M)
+    with torch.no_grad():
+        d, f = m1(torch.rand(2, 3, 64, 64))
+        pos, _, _ = m2(f, torch.stack([f, f, f], 1), torch.zeros(2, 3, 2), torch.zeros(2, 4))
+    assert d.shape == (2, 512) and torch.isfinite(pos).all()
+    # CoordNorm was fitted on the survey: its positions map into [-1, 1]
+    ds = XHZDataset.load(data / "survey")
+    xy = np.array([[fr.x, fr.y] for fr in ds.frames()])
+    from proteus_edge.calib.ship import CoordNorm
+    n = CoordNorm.from_dict(s2["coord_norm"]).normalize(xy)
+    assert n.min() >= -1 - 1e-9 and n.max() <= 1 + 1e-9
+
+
+@pytest.mark.parametrize("protocol", ["xhz", "closed-loop", "separate-run"])
+def test_eval_protocols(trained, protocol):
+    data, M, cache, out = trained
+    path = out / f"eval-{protocol}.json"
+    assert cli(["eval", "--data", str(data), "--models", str(M), "--protocol", protocol,
+                "--cache", str(cache), "--json", str(path)]) == 0
+    r = json.loads(path.read_text())
+    assert r["protocol"] == protocol and set(r["decks"]) == {"L0", "L1", "L2", "L3"}
+    for entry in list(r["decks"].values()) + [r["mean_over_decks"]]:
+        assert set(FIELDS) <= set(entry)
+        assert 0 <= entry["r1"] <= entry["r5"] <= 100
+        assert all(np.isfinite(entry[k]) for k in FIELDS)
+    n_test = {"xhz": 6, "closed-loop": 6, "separate-run": 18}[protocol]   # frames per scene
+    assert all(e["n"] == n_test for e in r["decks"].values())
+    if protocol == "xhz":
+        # with ground-truth history a smooth walk is extrapolated almost exactly: the reason
+        # this baseline is reported at all
+        assert r["mean_over_decks"]["extrap_mean"] < 0.05
+        assert r["n_coarse"] == 0
+    else:
+        assert r["n_coarse"] == 2 * 4                    # two coarse frames per sequence
+        assert set(r["over_time"]["stage2"]) >= {"first_quarter_mean", "last_quarter_mean"}
+    assert "| efficientnet_lite0 | tra |" in r["markdown"]
+
+
+def test_eval_bad_input_is_one_clear_error(trained, tmp_path, capsys):
+    data, _, cache, _ = trained
+    assert cli(["eval", "--data", str(data), "--models", str(tmp_path / "none"),
+                "--cache", str(cache)]) == 2
+    assert "stage1.json is missing" in capsys.readouterr().err
+    assert cli(["train", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "M")]) == 2

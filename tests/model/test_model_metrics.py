@@ -1,0 +1,53 @@
+"""model.metrics is numpy only (export/ scores ONNX models with it) and computes the paper's
+metrics."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from proteus_edge.model import metrics
+
+
+def test_metrics_module_does_not_import_torch():
+    code = "import sys; import proteus_edge.model.metrics; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_retrieve_recall_and_summary():
+    rng = np.random.default_rng(0)
+    db = rng.normal(size=(50, 8))
+    db[11] = db[10] + 0.05 * rng.normal(size=8)     # row 11 (0.3 m from query 2) looks alike
+    db_xy = np.stack([np.arange(50) * 1.0, np.zeros(50)], 1)
+    q = db[[3, 10, 20]] + 0.01 * rng.normal(size=(3, 8))
+    q_xy = db_xy[[3, 10, 20]] + np.array([[0.2, 0], [0.7, 0], [0.0, 0.4]])
+    top, sims = metrics.retrieve(q, db, k=5)
+    assert list(top[:, 0]) == [3, 10, 20]
+    assert (np.diff(sims, axis=1) <= 1e-6).all()                   # sorted by similarity
+    hit1 = metrics.recall_at(q_xy, db_xy, top, 1)
+    assert list(hit1) == [True, False, True]                       # 0.2 m, 0.7 m, 0.4 m
+    hit5 = metrics.recall_at(q_xy, db_xy, top, 5)
+    assert 11 in top[1] and hit5.all()              # R@5 finds row 11 within 0.5 m
+    err = np.linalg.norm(db_xy[top[:, 0]] - q_xy, axis=1)
+    s = metrics.summarize(np.array(["L0", "L0", "L3"]), hit1, hit5,
+                          {"stage1": err, "stage2": err / 2, "extrap": err, "pinit": err})
+    assert s["decks"]["L0"]["n"] == 2 and s["decks"]["L0"]["r1"] == pytest.approx(50.0)
+    assert s["decks"]["L0"]["stage1_mean"] == pytest.approx(0.45)
+    assert s["decks"]["L0"]["stage1_p90"] == pytest.approx(np.quantile([0.2, 0.7], 0.9))
+    assert s["mean_over_decks"]["stage2_mean"] == pytest.approx((0.225 + 0.2) / 2)
+    table = metrics.paper_table([("lite0", "tra", s["decks"])])
+    assert "| lite0 | tra | 50.0 |" in table and table.count("–") == 6 * 2   # L1, L2 missing
+
+
+def test_quarters_and_reliability():
+    err = np.r_[np.ones(4), np.full(4, 3.0)]
+    q = metrics.quarter_errors(np.arange(8), np.zeros(8), err)
+    assert q["first_quarter_mean"] == 1.0 and q["last_quarter_mean"] == 3.0
+    conf = np.r_[np.full(100, 0.9), np.full(100, 0.2)]
+    correct = np.r_[np.ones(90), np.zeros(10), np.ones(20), np.zeros(80)]
+    rel = metrics.reliability(conf, correct)
+    assert rel["ece"] == pytest.approx(0.0, abs=1e-9)
+    assert metrics.reliability(conf, 1 - correct)["ece"] > 0.5

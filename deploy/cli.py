@@ -9,6 +9,9 @@ from proteus_edge.report import write_json
 
 
 def register(sub) -> None:
+    from proteus_edge.deploy import selftest
+
+    selftest.register(sub)
     p = sub.add_parser("flash", help="install a bundle atomically, verified, with rollback",
                        description="Install BUNDLE into <root>/opt/proteus-edge/releases/<id>, "
                                    "verify it, switch `current` atomically, run the health "

@@ -163,7 +163,8 @@ def default_health_check(release: Path) -> tuple[bool, str]:
     """Run `proteus-edge selftest` on the switched release, as the robot would at boot."""
     cmd = [sys.executable, "-m", "proteus_edge", "selftest", "--bundle", str(release)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    lines = (proc.stderr.strip() or proc.stdout.strip() or "no output").splitlines()
+    text = proc.stdout if proc.returncode == 0 else proc.stderr
+    lines = (text.strip() or proc.stdout.strip() or proc.stderr.strip() or "no output").splitlines()
     return proc.returncode == 0, lines[-1]
 
 

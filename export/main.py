@@ -93,6 +93,33 @@ def _write_calib(path: Path, camera: Path | None, ship_frame: dict, mount_yaw: f
                     + yaml.safe_dump(doc, sort_keys=True, default_flow_style=None))
 
 
+def _write_selftest_frames(stage: Path, ds, table, size: int, n: int = 3) -> list[dict]:
+    """A few consecutive recorded crops (test split, yaw 0) that `proteus-edge selftest`
+    localizes on the robot after flashing: enough frames for stage 2's history to fill."""
+    import cv2
+
+    from proteus_edge.model.data import load_view
+
+    rows = np.flatnonzero((table.split == "test") & (table.yaw == 0))
+    for scene in dict.fromkeys(table.scene[rows]):
+        seq = rows[table.scene[rows] == scene]
+        if len(seq) >= n:
+            break
+    else:
+        seq = rows
+    (stage / "selftest").mkdir()
+    frames = []
+    for k, r in enumerate(seq[:n]):
+        name = f"selftest/{k:03d}.jpg"
+        rgb = load_view(ds, table.views[r], size)
+        cv2.imwrite(str(stage / name), np.ascontiguousarray(rgb[:, :, ::-1]),
+                    [cv2.IMWRITE_JPEG_QUALITY, 95])
+        frames.append({"image": name, "x": float(table.xy[r, 0]), "y": float(table.xy[r, 1]),
+                       "deck": str(table.deck[r]), "azimuth_deg": 0.0,
+                       "t_ms": int(table.views[r].frame.timestamp_ms)})
+    return frames
+
+
 def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_images: int = 256,
            sign: Path | None = None, stage1_onnx: Path | None = None,
            quant: QuantSettings = QuantSettings(), tol_r1: float = 1.0, tol_s2_pct: float = 5.0,
@@ -247,6 +274,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
                      positions=table.xy.astype(np.float32), yaw=table.yaw.astype(np.int16),
                      deck=np.array([XHZ_DECKS.by_name(d).index for d in table.deck], np.int8),
                      source_ids=source_ids)
+        selftest = _write_selftest_frames(stage, ds, table, size[0])
         _write_calib(stage / "calib.yaml", camera, ShipFrame(decks=XHZ_DECKS, norm=norm).to_dict(),
                      mount_yaw)
         fields = {
@@ -269,6 +297,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
             "map": {"n": len(table), "dtype": np.dtype(map_dtype).name,
                     "descriptor_dim": int(descq.shape[1]), "feature_dim": int(featq.shape[1])},
             "latency_budget_ms": LATENCY_BUDGET_MS,
+            "selftest": selftest,
             "parity": {"torch_onnx": report["parity_torch_onnx"], "precision": change,
                        "stage2_precision": report["stage2_precision"]},
             "quantization": quant.to_dict() if precision == "int8" else None,

@@ -21,6 +21,7 @@ PART_CLIS = [
     "proteus_edge.edge.cli",
     "proteus_edge.firmware_bridge.cli",
     "proteus_edge.deploy.cli",
+    "proteus_edge.demo",
 ]
 
 

@@ -1,0 +1,87 @@
+"""`proteus-edge selftest --bundle B`: the health check a robot runs after a flash (and at boot).
+
+Loads both models through the real runtime path (bundle verification, ONNX Runtime sessions,
+map), localizes the recorded frames the bundle carries (`selftest/` in the manifest) until stage
+2 has its history, and checks the result and the per-frame latency against the manifest's
+budget. Exit 0 healthy, 1 unhealthy (the last line says why), 2 bad input."""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from proteus_edge.errors import UserError
+from proteus_edge.report import write_json
+
+MAX_ERROR_M = 5.0          # a recorded survey frame must land near its own place
+
+
+def register(sub) -> None:
+    p = sub.add_parser("selftest", help="health check of an installed bundle (used by flash)")
+    p.add_argument("--bundle", type=Path, required=True)
+    p.add_argument("--key", type=Path, help="ed25519 public key the bundle must be signed with")
+    p.add_argument("--repeat", type=int, default=20, help="timed localizations (default 20)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--json", help="write the health report to PATH")
+    p.set_defaults(func=run_selftest)
+
+
+def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
+             threads: int = 1) -> dict:
+    from proteus_edge.edge.bundle import load_bundle
+    from proteus_edge.edge.localizer import Localizer
+    from proteus_edge.edge.sources import Frame
+    from proteus_edge.xhz import read_image
+
+    t0 = time.monotonic()
+    bundle = load_bundle(bundle_path, key=key)
+    frames_meta = bundle.manifest.get("selftest") or []
+    if not frames_meta:
+        raise UserError(f"{bundle_path}: the manifest lists no selftest frames (re-export it)")
+    localizer = Localizer(bundle, threads=threads)
+    load_s = time.monotonic() - t0
+    images = [read_image(bundle.file(f["image"])) for f in frames_meta]
+    problems, estimates, latencies = [], [], []
+    for rnd in range(max(1, repeat // len(images))):
+        localizer.reset()
+        for k, (img, meta) in enumerate(zip(images, frames_meta)):
+            frame = Frame(t_ns=int(meta["t_ms"]) * 1_000_000 + rnd, image=img, kind="perspective",
+                          azimuth_deg=float(meta["azimuth_deg"]), seq=k)
+            t = time.perf_counter()
+            est = localizer.localize(frame)
+            latencies.append((time.perf_counter() - t) * 1e3)
+            if rnd == 0:
+                estimates.append(est)
+    last, meta = estimates[-1], frames_meta[-1]
+    error = math.hypot(last.x - meta["x"], last.y - meta["y"])
+    if not all(math.isfinite(e.x) and math.isfinite(e.y) for e in estimates):
+        problems.append("non-finite position")
+    if last.status != "ok":
+        problems.append(f"last recorded frame gave status {last.status} (stage 2 did not run)")
+    if error > MAX_ERROR_M:
+        problems.append(f"recorded frame localized {error:.1f} m from where it was taken")
+    if last.deck != meta["deck"]:
+        problems.append(f"deck {last.deck} instead of {meta['deck']}")
+    budget = float(bundle.manifest.get("latency_budget_ms") or math.inf)
+    p99 = float(np.percentile(latencies, 99))
+    if p99 > budget:
+        problems.append(f"localize p99 {p99:.1f} ms over the {budget:.0f} ms budget")
+    return {"bundle": str(bundle_path), "release": bundle.id, "healthy": not problems,
+            "problems": problems, "load_s": round(load_s, 3), "error_m": error,
+            "status": last.status, "deck": last.deck, "latency_p50_ms": float(np.median(latencies)),
+            "latency_p99_ms": p99, "latency_budget_ms": budget, "timed_frames": len(latencies)}
+
+
+def run_selftest(args) -> int:
+    report = selftest(args.bundle, args.key, args.repeat, args.threads)
+    write_json(args.json, report)
+    if report["healthy"]:
+        print(f"selftest OK: release {report['release']}, error {report['error_m']:.2f} m, "
+              f"localize p99 {report['latency_p99_ms']:.1f} ms "
+              f"(budget {report['latency_budget_ms']:.0f} ms)")
+        return 0
+    print(f"selftest FAILED: {'; '.join(report['problems'])}", file=sys.stderr)
+    return 1

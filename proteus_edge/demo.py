@@ -1,0 +1,143 @@
+"""`proteus-edge demo` (what `make demo` runs): the whole job on the built-in sample vessel.
+
+    sim ─► train ─► eval (xhz, closed-loop, separate-run) ─► export int8 ─► flash into a local
+    root ─► run the edge runtime on an inspection recording at 5 Hz, serial into `listen` over a
+    pseudo-terminal pair, and once as fast as possible ─► report.md, report.json, floor plans
+
+Every step is the user-facing command run as a subprocess, so the demo exercises exactly what a
+user types. Steps whose outputs exist for the same inputs are skipped (a stamp file records the
+command line), so a second run reuses the cache.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from proteus_edge.errors import UserError
+from proteus_edge.report import write_json
+
+PRESETS = {
+    # The sample vessel of the README.
+    "demo": {"seed": 7, "sim": [], "train": [], "export": [], "run_speed": "1"},
+    # A few minutes end to end, for the slow end-to-end test.
+    "tiny": {"seed": 0, "sim": [],
+             "train": ["--s1-epochs", "1", "--s1-anchors", "200", "--epochs", "4"],
+             "export": ["--calib-images", "64"], "run_speed": "4"},
+}
+PROTOCOLS = ("xhz", "closed-loop", "separate-run")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="run the whole job on the built-in sample vessel",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="demo", choices=sorted(PRESETS))
+    p.add_argument("--out", type=Path, default=Path("demo-out"))
+    p.add_argument("--cache", type=Path, default=Path(".cache"),
+                   help="where the vessel and the trained models are kept between runs")
+    p.add_argument("--json", help="write the demo report (also demo-out/report.json) to PATH")
+    p.set_defaults(func=run_demo)
+
+
+class Steps:
+    """Runs commands as subprocesses, skipping those whose stamp matches, timing each."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.times: dict[str, float] = {}
+        self.skipped: list[str] = []
+
+    def cli(self, *args) -> list[str]:
+        return [sys.executable, "-m", "proteus_edge", *map(str, args)]
+
+    def run(self, name: str, cmd: list[str], outputs: list[Path], stamp_dir: Path | None = None,
+            **popen) -> None:
+        stamp = (stamp_dir or self.out) / f".stamp-{name}.json"
+        key = {"cmd": cmd[2:]}
+        if all(p.exists() for p in outputs) and stamp.is_file() \
+                and json.loads(stamp.read_text()) == key:
+            self.skipped.append(name)
+            print(f"== {name}: up to date, skipped", file=sys.stderr)
+            return
+        print(f"== {name}: {' '.join(map(str, cmd[2:]))}", file=sys.stderr)
+        t = time.monotonic()
+        proc = subprocess.run(cmd, **popen)
+        self.times[name] = round(time.monotonic() - t, 2)
+        if proc.returncode != 0:
+            raise UserError(f"step {name!r} failed (exit {proc.returncode}): "
+                            f"{' '.join(map(str, cmd[2:]))}")
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(json.dumps(key))
+
+
+def run_demo(args) -> int:
+    from proteus_edge.demo_report import write_report
+    from proteus_edge.nullmodem import NullModem
+
+    t0 = time.monotonic()
+    preset = PRESETS[args.preset]
+    out, cache = args.out, args.cache
+    out.mkdir(parents=True, exist_ok=True)
+    vessel = cache / f"vessel-{args.preset}-{preset['seed']}"
+    models = cache / f"models-{args.preset}-{preset['seed']}"
+    steps = Steps(out)
+
+    steps.run("sim", steps.cli("sim", "--preset", args.preset, "--seed", preset["seed"],
+                               "--out", vessel, "--json", out / "sim.json", *preset["sim"]),
+              [vessel / "report.json", out / "sim.json"], stamp_dir=cache)
+    steps.run("train", steps.cli("train", "--data", vessel, "--out", models, "--cache",
+                                 cache / "model", "--json", models / "train_report.json",
+                                 *preset["train"]),
+              [models / "stage1.json", models / "stage2.json"], stamp_dir=cache)
+    if (out / "train.json").resolve() != (models / "train_report.json").resolve():
+        shutil.copyfile(models / "train_report.json", out / "train.json")
+    for protocol in PROTOCOLS:
+        steps.run(f"eval-{protocol}",
+                  steps.cli("eval", "--data", vessel, "--models", models, "--protocol", protocol,
+                            "--cache", cache / "model", "--json", out / f"eval-{protocol}.json"),
+                  [out / f"eval-{protocol}.json"])
+    bundle = out / "bundle"
+    steps.run("export", steps.cli("export", "--models", models, "--data", vessel, "--out", bundle,
+                                  "--json", out / "export.json", *preset["export"]),
+              [bundle / "manifest.json", out / "export.json"])
+    root = out / "robot"
+    steps.run("flash", steps.cli("flash", bundle, "--root", root, "--json", out / "flash.json"),
+              [])   # always: flashing an installed release re-verifies it and is quick
+
+    recordings = sorted((vessel / "recordings").glob("inspect_*.mcap"))
+    if not recordings:
+        raise UserError(f"{vessel}/recordings has no inspection run recording")
+    replay = out / "replay.mcap"
+    shutil.copyfile(recordings[0], replay)
+    current = root / "opt" / "proteus-edge" / "current"
+
+    # 5 Hz run with the serial feed going into `listen` through a null-modem pty pair.
+    with NullModem() as cable:
+        listen = subprocess.Popen(
+            steps.cli("listen", "--serial", cable.paths[1], "--jsonl", "--timeout", "5",
+                      "--json", out / "serial.json"),
+            stdout=open(out / "serial-capture.jsonl", "w"), stderr=subprocess.DEVNULL)
+        time.sleep(0.5)   # listen has its port open before the first frame
+        try:
+            steps.run("run-5hz", steps.cli("run", "--bundle", current, "--source", replay,
+                                           "--log", out / "run.mcap", "--serial", cable.paths[0],
+                                           "--rate", 5, "--speed", preset["run_speed"],
+                                           "--json", out / "run.json"), [])
+        finally:
+            try:
+                listen.wait(timeout=20)   # it stops after 5 s of silence
+            except subprocess.TimeoutExpired:
+                listen.terminate()
+                listen.wait()
+    steps.run("run-max", steps.cli("run", "--bundle", current, "--source", replay, "--log",
+                                   out / "run-max.mcap", "--speed", "max", "--rate", 1000,
+                                   "--json", out / "run-max.json"), [])
+    report = write_report(out, vessel, steps.times, steps.skipped,
+                          wall_s=time.monotonic() - t0)
+    write_json(args.json, report)
+    print(f"demo finished in {time.monotonic() - t0:.0f} s: {out / 'report.md'}")
+    return 0

@@ -23,7 +23,7 @@ import torch
 
 from proteus_edge.calib.ship import CoordNorm
 from proteus_edge.errors import UserError
-from proteus_edge.model import metrics
+from proteus_edge.model import confidence, metrics
 from proteus_edge.model.data import crop_table, load_survey, run_roots
 from proteus_edge.model.encode import DEFAULT_CACHE
 from proteus_edge.model.stage1 import read_stage1_config
@@ -65,6 +65,8 @@ def closed_loop(runner: Stage2Runner, q_feat, seq, order, top1_xy, top1_feat, to
     n = len(q_feat)
     est, pinit, extrap = top1_xy.copy(), top1_xy.copy(), top1_xy.copy()
     coarse = np.ones(n, bool)
+    hist = np.stack([top1_xy, top1_xy], 1)
+    wts = np.full((n, 3), 1.0)
     seqs = [np.flatnonzero(seq == s)[np.argsort(order[seq == s], kind="stable")]
             for s in np.unique(seq)]
     for t in range(2, max(len(s) for s in seqs)):
@@ -74,13 +76,17 @@ def closed_loop(runner: Stage2Runner, q_feat, seq, order, top1_xy, top1_feat, to
         fr = np.stack([top1_feat[idx], q_feat[h1], q_feat[h2]], 1)
         pr = np.stack([top1_xy[idx], est[h1], est[h2]], 1)
         az = np.stack([q_yaw[idx], top1_yaw[idx], q_yaw[h1], q_yaw[h2]], 1)
-        pos, pin, _ = runner(q_feat[idx], fr, pr, az)
+        pos, pin, w = runner(q_feat[idx], fr, pr, az)
         est[idx], pinit[idx], extrap[idx] = pos, pin, 2 * est[h1] - est[h2]
+        wts[idx], hist[idx] = w, pr[:, 1:]
         coarse[idx] = False
-    return est, pinit, extrap, coarse
+    return est, pinit, extrap, coarse, wts, hist
 
 
-def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE) -> dict:
+def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
+             split: str = "test") -> dict:
+    """One models folder under one protocol. `split` (xhz/closed-loop): the survey split whose
+    yaw-0 crops are the queries ("val" is used to fit the confidence)."""
     if protocol not in PROTOCOLS:
         raise UserError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     ds = load_survey(data)
@@ -92,8 +98,11 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE) -
            "aggregator": s1["aggregator"], "mode": s1["mode"], "ablate": runner.cfg.get("ablate")}
 
     if protocol in ("xhz", "closed-loop"):
-        q = np.flatnonzero((table.split == "test") & (table.yaw == 0))
-        db = np.flatnonzero(((table.split == "test") & (table.yaw != 0)) | (table.split != "test"))
+        q = np.flatnonzero((table.split == split) & (table.yaw == 0))
+        if split == "test":   # the paper's test database: other yaws of test + train + val
+            db = np.flatnonzero((table.yaw != 0) | (table.split != "test"))
+        else:                 # the val database for confidence fitting: train + other yaws of val
+            db = np.flatnonzero((table.split == "train") | ((table.split == split) & (table.yaw != 0)))
         q_xy, q_feat, q_deck, q_yaw = table.xy[q], feats[q], table.deck[q], table.yaw[q]
         q_desc, seq, order = desc[q], table.scene[q], table.index[q]
         db_xy, db_feat, db_yaw, db_desc = table.xy[db], feats[db], table.yaw[db], desc[db]
@@ -131,19 +140,30 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE) -
         fr = np.stack([db_feat[t1[ok]], feats[h1[ok]], feats[h2[ok]]], 1)
         pr = np.stack([stage1_xy[ok], table.xy[h1[ok]], table.xy[h2[ok]]], 1)
         az = np.stack([q_yaw[ok], db_yaw[t1[ok]], table.yaw[h1[ok]], table.yaw[h2[ok]]], 1)
-        est[ok], pinit[ok], _ = runner(q_feat[ok], fr, pr, az)
+        wts, hist = np.ones((len(q), 3)), np.stack([stage1_xy, stage1_xy], 1)
+        est[ok], pinit[ok], wts[ok] = runner(q_feat[ok], fr, pr, az)
+        hist[ok] = pr[:, 1:]
         extrap[ok] = 2 * table.xy[h1[ok]] - table.xy[h2[ok]]
         coarse = ~ok
     else:
-        est, pinit, extrap, coarse = closed_loop(runner, q_feat, seq, order, stage1_xy,
+        est, pinit, extrap, coarse, wts, hist = closed_loop(runner, q_feat, seq, order, stage1_xy,
                                                  db_feat[t1], db_yaw[t1], q_yaw)
     errs = _errors({"stage1": stage1_xy, "stage2": est, "extrap": extrap, "pinit": pinit}, q_xy)
     out |= metrics.summarize(q_deck, hit1, hit5, errs)
     out["n_coarse"] = int(coarse.sum())
     if protocol != "xhz":
         out["over_time"] = {k: metrics.quarter_errors(order, seq, errs[k]) for k in errs}
+    x = confidence.cues(sims, stage1_xy, hist, est, pinit, wts)
+    conf_model = confidence.load(models_dir)
+    if conf_model is not None:
+        conf = confidence.predict(conf_model, x)
+        ok2 = errs["stage2"] <= conf_model["threshold_m"]
+        out["confidence"] = {"threshold_m": conf_model["threshold_m"],
+                             "mean_confidence": float(conf.mean()),
+                             "observed_rate": float(ok2.mean()),
+                             "reliability": metrics.reliability(conf, ok2)}
     out["_per_query"] = {"deck": q_deck, "seq": seq, "order": order, "err": errs,
-                         "sims": sims, "hit1": hit1}
+                         "sims": sims, "hit1": hit1, "cues": x, "coarse": coarse}
     return out
 
 
@@ -161,6 +181,13 @@ def evaluate_many(data, models_dirs: list, protocol: str, cache_dir=DEFAULT_CACH
     if any(r["ablate"] for r in reports):
         md += ["## Ablation", "", metrics.ablation_table(abl, "p90"),
                metrics.ablation_table(abl, "mean")]
+    if "confidence" in main:
+        md += ["## Confidence reliability (P(stage-2 error <= "
+               f"{main['confidence']['threshold_m']} m))", "",
+               "| bin | n | stated | observed |", "|---|---|---|---|"]
+        md += [f"| {b['lo']:.1f}–{b['hi']:.1f} | {b['n']} | {b['confidence']:.2f} | "
+               f"{b['accuracy']:.2f} |" for b in main["confidence"]["reliability"]["bins"]]
+        md += ["", f"ECE {main['confidence']['reliability']['ece']:.3f}", ""]
     main["markdown"] = "\n".join(md)
     if len(reports) > 1:
         main["others"] = [{k: v for k, v in r.items() if k not in ("_per_query",)}

@@ -37,6 +37,22 @@ def survey_features(models_dir, ds, table, cache_dir):
     return descriptors_features(split, acts)
 
 
+def fit_confidence(data, models_dir, cache_dir) -> dict:
+    """Fit M/confidence.json on the val split walked in closed loop (as the device runs)."""
+    from proteus_edge.model import confidence
+    from proteus_edge.model.evaluate import evaluate
+
+    r = evaluate(data, models_dir, "closed-loop", cache_dir, split="val")
+    pq = r["_per_query"]
+    keep = ~pq["coarse"]
+    correct = pq["err"]["stage2"][keep] <= confidence.THRESHOLD_M
+    if keep.sum() < 10 or correct.all() or not correct.any():
+        return {"fitted": False, "why": "too few val estimates or only one outcome"}
+    model = confidence.fit(pq["cues"][keep], correct)
+    confidence.save(model, models_dir)
+    return {"fitted": True, "n": int(keep.sum()), "val_rate": float(correct.mean())}
+
+
 def main(data, out, stage="all", stage1_cfg=None, stage2_cfg=None, weights=None,
          cache_dir=DEFAULT_CACHE, json_path=None, paper_schedule=False, log=print) -> dict:
     out = Path(out)
@@ -71,6 +87,7 @@ def main(data, out, stage="all", stage1_cfg=None, stage2_cfg=None, weights=None,
                     {"train": {k: r2["cfg"][k] for k in ("r1_source", "history_noise", "epochs",
                                                          "lr", "batch")}})
         report["stage2"] = r2
+        report["confidence"] = fit_confidence(data, out, cache_dir)
     report["total_s"] = round(time.time() - t0, 1)
     write_json(out / "train_report.json", report)
     write_json(json_path, report)

@@ -51,3 +51,18 @@ def test_quarters_and_reliability():
     rel = metrics.reliability(conf, correct)
     assert rel["ece"] == pytest.approx(0.0, abs=1e-9)
     assert metrics.reliability(conf, 1 - correct)["ece"] > 0.5
+
+
+def test_confidence_fit_is_calibrated_on_held_out_data():
+    from proteus_edge.model import confidence
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(4000, len(confidence.FEATURES)))
+    p_true = 1 / (1 + np.exp(-(1.5 * x[:, 0] - 2.0 * x[:, 2] + 0.3)))
+    y = rng.random(4000) < p_true
+    model = confidence.fit(x[:2000], y[:2000])
+    p = confidence.predict(model, x[2000:])
+    assert metrics.reliability(p, y[2000:])["ece"] < 0.05
+    assert np.corrcoef(p, p_true[2000:])[0, 1] > 0.97
+    # a constant guess is badly calibrated on the same data: the check can fail
+    assert metrics.reliability(np.full(2000, 0.9), y[2000:])["ece"] > 0.2

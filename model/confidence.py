@@ -1,0 +1,62 @@
+"""A calibrated confidence for each stage-2 estimate (beyond the paper), numpy only so the edge
+and export can evaluate it: P(stage-2 error <= threshold) from a logistic model on cues the
+device has at run time:
+    top-1 cosine similarity, top-1 minus top-2 similarity (retrieval margin),
+    log distance between r1 and the history centroid (reference spread / disagreement),
+    log distance between the estimate and p_init, max similarity weight w_sim.
+Fitted on the survey's val split walked in closed loop (as the device runs), saved as
+M/confidence.json {"features", "mean", "std", "weights", "bias", "threshold_m"}; the eval report
+shows its reliability curve on the test queries (ECE = expected calibration error).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+FEATURES = ("sim_top1", "margin", "log_r1_hist_dist", "log_est_pinit_dist", "w_max")
+THRESHOLD_M = 0.5
+
+
+def cues(sims: np.ndarray, r1_xy, hist_xy, est_xy, pinit_xy, weights) -> np.ndarray:
+    """sims [N,>=2] (sorted top-K similarities), r1_xy [N,2], hist_xy [N,2,2], est/pinit [N,2],
+    weights [N,3] -> [N, len(FEATURES)]."""
+    margin = sims[:, 0] - (sims[:, 1] if sims.shape[1] > 1 else 0.0)
+    spread = np.linalg.norm(r1_xy - hist_xy.mean(axis=1), axis=1)
+    moved = np.linalg.norm(est_xy - pinit_xy, axis=1)
+    return np.stack([sims[:, 0], margin, np.log(spread + 0.05), np.log(moved + 0.05),
+                     weights.max(axis=1)], axis=1)
+
+
+def fit(x: np.ndarray, correct: np.ndarray, l2: float = 1e-2, iters: int = 200) -> dict:
+    """Logistic regression by Newton's method on standardized cues."""
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    z = np.c_[(x - mean) / std, np.ones(len(x))]
+    y = correct.astype(np.float64)
+    w = np.zeros(z.shape[1])
+    for _ in range(iters):
+        p = 1 / (1 + np.exp(-np.clip(z @ w, -30, 30)))
+        grad = z.T @ (p - y) + l2 * np.r_[w[:-1], 0]
+        hess = (z * (p * (1 - p))[:, None]).T @ z + l2 * np.eye(len(w))
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return {"features": list(FEATURES), "mean": mean.tolist(), "std": std.tolist(),
+            "weights": w[:-1].tolist(), "bias": float(w[-1]), "threshold_m": THRESHOLD_M,
+            "n_fit": int(len(x)), "fit_accuracy_rate": float(y.mean())}
+
+
+def predict(model: dict, x: np.ndarray) -> np.ndarray:
+    z = (x - np.asarray(model["mean"])) / np.asarray(model["std"])
+    return 1 / (1 + np.exp(-np.clip(z @ np.asarray(model["weights"]) + model["bias"], -30, 30)))
+
+
+def save(model: dict, models_dir) -> None:
+    (Path(models_dir) / "confidence.json").write_text(json.dumps(model, indent=2) + "\n")
+
+
+def load(models_dir) -> dict | None:
+    path = Path(models_dir) / "confidence.json"
+    return json.loads(path.read_text()) if path.is_file() else None

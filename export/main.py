@@ -299,6 +299,8 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
             "latency_budget_ms": LATENCY_BUDGET_MS,
             "selftest": selftest,
             "parity": {"torch_onnx": report["parity_torch_onnx"], "precision": change,
+                       "fp32": score32["mean_over_decks"],
+                       precision: scoreq["mean_over_decks"],
                        "stage2_precision": report["stage2_precision"]},
             "quantization": quant.to_dict() if precision == "int8" else None,
             "models": {"stage1": cfg1, "stage2": {k: v for k, v in cfg2.items()}},

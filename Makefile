@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 EXTRAS := train,sim,mavlink,test
 PYTEST_ARGS ?=
 
-.PHONY: venv sysdeps test test-py test-c demo bench clean
+.PHONY: venv sysdeps test test-py test-c fuzz demo bench clean
 
 venv: $(STAMP)
 
@@ -33,12 +33,23 @@ test-py: venv
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # The portable C decoder of the firmware bridge, built with warnings as errors and sanitizers.
+# With clang present, ctest also fuzzes the parser for 10 s.
 test-c:
-	@if [ -f firmware_bridge/c/CMakeLists.txt ]; then \
-	  cmake -S firmware_bridge/c -B build/firmware_bridge -G Ninja -DCMAKE_BUILD_TYPE=Debug >/dev/null && \
-	  cmake --build build/firmware_bridge && \
-	  ctest --test-dir build/firmware_bridge --output-on-failure; \
-	fi
+	cmake -S firmware_bridge/c -B build/firmware_bridge -G Ninja -DCMAKE_BUILD_TYPE=Debug >/dev/null
+	cmake --build build/firmware_bridge
+	ctest --test-dir build/firmware_bridge --output-on-failure
+
+# libFuzzer on the C parser for FUZZ_SECONDS (installs clang if missing); JSON report in
+# build/firmware_bridge_fuzz/fuzz-report.json.
+FUZZ_SECONDS ?= 60
+fuzz:
+	@command -v clang >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then echo "installing: clang"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq clang >/dev/null; \
+	  else echo "clang is missing (run: sudo apt-get install clang)"; exit 1; fi; }
+	cmake -S firmware_bridge/c -B build/firmware_bridge_fuzz -G Ninja -DCMAKE_BUILD_TYPE=Debug >/dev/null
+	cmake --build build/firmware_bridge_fuzz --target fuzz_build test_proteus_fb
+	firmware_bridge/c/fuzz/run.sh build/firmware_bridge_fuzz $(FUZZ_SECONDS)
 
 demo: venv
 	$(BIN)/proteus-edge sim --preset demo --seed 7 --out demo-out/vessel --json demo-out/sim-report.json

@@ -76,7 +76,7 @@ if(PFB_CLANG)
             ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/fuzz_parser.c -o ${PFB_FUZZ_BIN}
     DEPENDS src/proteus_fb.c fuzz/fuzz_parser.c include/proteus_fb.h
     COMMENT "Building the libFuzzer target with ${PFB_CLANG}")
-  add_custom_target(pfb_fuzz ALL DEPENDS ${PFB_FUZZ_BIN})
+  add_custom_target(fuzz_build ALL DEPENDS ${PFB_FUZZ_BIN})
   set(PFB_CORPUS ${CMAKE_CURRENT_BINARY_DIR}/fuzz_corpus)
   add_test(NAME fuzz_seeds_write COMMAND ${CMAKE_COMMAND} -E make_directory ${PFB_CORPUS})
   add_test(NAME fuzz_seeds_fill COMMAND test_proteus_fb --write-seeds ${PFB_CORPUS})

@@ -81,7 +81,7 @@ def bench_c() -> dict:
         raise SystemExit("cmake is needed for the C half of this benchmark")
     gen = ["-G", "Ninja"] if shutil.which("ninja") else []
     subprocess.run([cmake, "-S", ROOT / "firmware_bridge" / "c", "-B", BUILD, *gen,
-                    "-DCMAKE_BUILD_TYPE=Release", "-DPFB_SANITIZE=OFF"], check=True,
+                    "-DCMAKE_BUILD_TYPE=Release", "-DPFB_SANITIZE=OFF", "-DPFB_FUZZ=OFF"], check=True,
                    capture_output=True)
     subprocess.run([cmake, "--build", BUILD, "--target", "pfb_bench"], check=True,
                    capture_output=True)

@@ -58,9 +58,11 @@ def parse_command(text: str):
 
 def format_message(msg, t: float) -> str:
     """One human-readable line per frame."""
-    from proteus_edge.firmware_bridge.protocol import Ack, Heartbeat, MsgType, Pose
+    from proteus_edge.firmware_bridge.protocol import Ack, Heartbeat, MsgType, Pose, ResetHistory
 
     head = f"#{msg.seq:5d} +{t:8.3f}s {msg.TYPE.name.lower():<13}"
+    if isinstance(msg, ResetHistory):
+        return head.rstrip()
     if isinstance(msg, Pose):
         hdg = "-" if msg.heading_deg is None else f"{msg.heading_deg:6.2f}"
         deck = "-" if msg.deck is None else f"L{msg.deck}"

@@ -378,7 +378,8 @@ def encode(msg: Message, seq: int) -> bytes:
 
 
 class Encoder:
-    """Keeps the sender's sequence counter: one counter for every frame this side sends."""
+    """Keeps the sender's sequence counter: one counter for every frame this side sends.
+    encode() also sets msg.seq, so a sent command can be matched with its Ack."""
 
     def __init__(self, first_seq: int = 0):
         self.seq = first_seq & 0xFFFF

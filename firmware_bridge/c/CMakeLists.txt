@@ -64,8 +64,11 @@ set_tests_properties(example_firmware PROPERTIES FIXTURES_REQUIRED golden_stream
 
 # libFuzzer needs clang. With it, the fuzz target is built and fuzzed for 10 s as a test;
 # `make fuzz` at the repository root installs clang if needed and runs it longer.
-find_program(PFB_CLANG NAMES clang clang-16 clang-15 clang-14)
-if(PFB_CLANG)
+option(PFB_FUZZ "Build the libFuzzer target and its short ctest when clang is found" ON)
+if(PFB_FUZZ)
+  find_program(PFB_CLANG NAMES clang clang-16 clang-15 clang-14)
+endif()
+if(PFB_FUZZ AND PFB_CLANG)
   set(PFB_FUZZ_BIN ${CMAKE_CURRENT_BINARY_DIR}/pfb_fuzz)
   add_custom_command(
     OUTPUT ${PFB_FUZZ_BIN}
@@ -85,6 +88,6 @@ if(PFB_CLANG)
   add_test(NAME fuzz_parser_10s COMMAND ${PFB_FUZZ_BIN} -max_total_time=10 -seed=1 -print_final_stats=1 ${PFB_CORPUS})
   set_tests_properties(fuzz_parser_10s PROPERTIES FIXTURES_REQUIRED fuzz_seeds TIMEOUT 60)
 else()
-  message(STATUS "clang not found: the libFuzzer target and its 10 s ctest are not built "
-                 "(`make fuzz` installs clang)")
+  message(STATUS "clang not found (or PFB_FUZZ=OFF): the libFuzzer target and its 10 s ctest "
+                 "are not built (`make fuzz` installs clang)")
 endif()

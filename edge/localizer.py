@@ -31,6 +31,36 @@ from proteus_edge.errors import UserError
 log = logging.getLogger("proteus_edge.edge.localizer")
 
 MAP_KEYS = ("descriptors", "features", "positions", "yaw", "deck", "source_ids")
+_BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                 "openblas_set_num_threads64_", "openblas_set_num_threads",
+                 "MKL_Set_Num_Threads")
+
+
+def limit_blas_threads(n: int) -> bool:
+    """Pin numpy's BLAS to `n` threads (the retrieval matmul). On a busy 2-core board a
+    multi-threaded sgemv was measured 16x slower than one thread (14.8 vs 0.9 ms for 6000x512).
+    Best effort, like threadpoolctl: finds the loaded BLAS and calls its setter."""
+    import ctypes
+
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = {line.split()[-1] for line in fh
+                    if ("blas" in line.lower() or "mkl" in line.lower()) and ".so" in line}
+    except OSError:
+        return False
+    done = False
+    for path in sorted(libs):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SETTERS:
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn(ctypes.c_int(int(n)))
+                done = True
+                break
+    return done
 
 
 @dataclass
@@ -106,7 +136,8 @@ class Localizer:
         self.decks = bundle.decks
         calibration = m.get("calibration") or {}
         self.pano_yaw_deg = float(pano_yaw_deg if pano_yaw_deg is not None
-                                  else calibration.get("pano_yaw_deg", 0.0))
+                                  else calibration.get("panorama_mount_yaw_deg",
+                                                       calibration.get("pano_yaw_deg", 0.0)))
         self.pano_spec = CropSpec(self.pano_yaw_deg, self.spec0.pitch_deg, self.spec0.hfov_deg,
                                   self.spec0.width, self.spec0.height)
         self.camera = self._load_camera()
@@ -130,6 +161,7 @@ class Localizer:
 
         # --- the map: precomputed once, float32 normalized matrix for one matmul per frame
         self._load_map()
+        limit_blas_threads(threads)
 
         # --- per-frame buffers, allocated once
         h, w = self.spec0.height, self.spec0.width

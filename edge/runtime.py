@@ -29,7 +29,8 @@ log = logging.getLogger("proteus_edge.edge.runtime")
 
 GAP_S = 1.0                    # no frame for this long: a camera gap (counted, logged)
 DIAGNOSTICS_PERIOD_S = 1.0
-STAGES = ("decode", "wait", "crop", "stage1", "retrieval", "stage2", "output", "e2e")
+STAGES = ("decode", "crop", "stage1", "retrieval", "stage2", "output", "e2e", "wait",
+          "capture_to_output")
 
 
 @dataclass
@@ -54,7 +55,7 @@ class _Capture(threading.Thread):
         self.lockstep = lockstep
         self.stats = stats
         self.cond = threading.Condition()
-        self.slot = None             # (frame, t_ready, decode_s)
+        self.slot = None             # (frame, t_ready): perf_counter when it was decoded
         self.ended = False
         self.error: BaseException | None = None
         self.stop = False
@@ -63,19 +64,17 @@ class _Capture(threading.Thread):
         try:
             it = iter(self.source)
             while not self.stop:
-                t = time.perf_counter()
                 try:
                     frame = next(it)
                 except StopIteration:
                     break
-                decode_s = time.perf_counter() - t
                 with self.cond:
                     if self.lockstep:
                         while self.slot is not None and not self.stop:
                             self.cond.wait(0.1)
                     elif self.slot is not None:
                         self.stats.dropped_stale += 1     # latest frame wins
-                    self.slot = (frame, time.perf_counter(), decode_s)
+                    self.slot = (frame, time.perf_counter())
                     self.cond.notify_all()
         except BaseException as exc:  # a source error ends the run with its message
             self.error = exc
@@ -196,22 +195,26 @@ class Runtime:
         lockstep = self.speed is None
         capture = _Capture(self.source, lockstep, self.stats)
         capture.start()
-        start = time.monotonic()
+        # One clock for the loop: perf_counter (CLOCK_MONOTONIC, never steps).
+        clock = time.perf_counter
+        start = clock()
         next_allowed = start
         last_frame = start
         last_diag = start
         last_thumb = -math.inf
         in_gap = False
+        skipped_stale = False
         try:
             while not self.stop_event.is_set():
                 if self.max_frames is not None and self.stats.processed >= self.max_frames:
                     break
-                now = time.monotonic()
+                now = clock()
                 if not lockstep and now < next_allowed:
                     self.stop_event.wait(next_allowed - now)
                     continue
+                tick = now                       # when the loop became ready for a frame
                 item = capture.take(timeout=0.2)
-                now = time.monotonic()
+                now = clock()
                 if self.log is not None:
                     self.log.tick()
                 if now - last_diag >= DIAGNOSTICS_PERIOD_S:
@@ -228,9 +231,18 @@ class Runtime:
                     continue
                 in_gap = False
                 last_frame = now
-                frame, t_ready, decode_s = item
+                frame, t_ready = item
                 period = 1.0 / (self.rate * (self.speed or 1.0))
-                next_allowed = now + period
+                if not lockstep and not skipped_stale and not capture.ended and \
+                        t_ready < tick - period / 2:
+                    # Decoded long before the loop was ready: with a camera faster than the
+                    # loop a fresh frame is moments away, so take that one instead (once).
+                    self.stats.dropped_stale += 1
+                    skipped_stale = True
+                    continue
+                skipped_stale = False
+                # Schedule from the frame's arrival, so the next frame is taken as it arrives.
+                next_allowed = t_ready + period
                 t_take = time.perf_counter()
                 try:
                     est = self.localizer.localize(frame)
@@ -246,15 +258,15 @@ class Runtime:
                     last_thumb = now
                     self._thumbnail(frame)
                 t_out = time.perf_counter()
-                self._account(frame, est, latency, decode_s, t_take - t_ready, t_out - t_loc,
-                              t_out - t_ready + decode_s)
+                self._account(frame, est, latency, t_take - t_ready, t_out - t_loc,
+                              t_out - t_take)
         finally:
             capture.stop = True
             self.source.close()
             with capture.cond:
                 capture.cond.notify_all()
             capture.join(timeout=2.0)
-            self.wall_s = time.monotonic() - start
+            self.wall_s = clock() - start
             self._diagnostics(time.time_ns())
         if capture.error is not None and not isinstance(capture.error, KeyboardInterrupt):
             if isinstance(capture.error, UserError):
@@ -273,17 +285,22 @@ class Runtime:
         if ok:
             self.log.thumbnail(frame.t_ns, buf.tobytes())
 
-    def _account(self, frame, est, latency, decode_s, wait_s, output_s, e2e_s) -> None:
+    def _account(self, frame, est, latency, wait_s, output_s, process_s) -> None:
+        """e2e: the frame's own work, decode -> pose queued on every output. `wait` (decoded
+        frame waiting for the loop's next tick) is the scheduler's phase, reported apart;
+        capture_to_output = e2e + wait."""
         s = self.stats
         s.processed += 1
         s.status[est.status] = s.status.get(est.status, 0) + 1
         lat = s.latencies
-        lat["decode"].append(decode_s * 1e3)
-        lat["wait"].append(wait_s * 1e3)
+        lat["decode"].append(frame.decode_ms)
         for k in ("crop", "stage1", "retrieval", "stage2"):
             lat[k].append(latency[k])
         lat["output"].append(output_s * 1e3)
-        lat["e2e"].append(e2e_s * 1e3)
+        e2e = frame.decode_ms + process_s * 1e3
+        lat["e2e"].append(e2e)
+        lat["wait"].append(wait_s * 1e3)
+        lat["capture_to_output"].append(e2e + wait_s * 1e3)
         truth = frame.ground_truth
         if truth is not None:
             deck = truth.deck or "?"

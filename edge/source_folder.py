@@ -7,6 +7,7 @@ Frames are spaced by `timestamp_ms` of labels.csv, scenes one after another.
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Iterator
 
@@ -77,6 +78,7 @@ class FolderSource(FrameSource):
 
     def _frames(self) -> Iterator[Frame]:
         for t_ns, path, kind, azimuth, truth in self.items:
+            t0 = time.perf_counter()
             try:
                 data = np.fromfile(str(path), dtype=np.uint8)
             except OSError as exc:
@@ -90,7 +92,7 @@ class FolderSource(FrameSource):
                 h, w = image.shape[:2]
                 kind = "pano" if abs(w - 2 * h) <= 2 else "perspective"
             yield Frame(t_ns, image, kind, azimuth, truth, source_id=path.name,
-                        decode_scale=factor)
+                        decode_scale=factor, decode_ms=(time.perf_counter() - t0) * 1e3)
 
 
 def create(spec: str, speed=1.0, min_pano_width=None) -> FolderSource:

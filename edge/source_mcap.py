@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from typing import Iterator
 
 from proteus_edge.edge import topics
@@ -77,7 +78,9 @@ class McapSource(FrameSource):
 
         def finish(p) -> Frame | None:
             t_ns, data, kind, topic, log_seq = p
+            t0 = time.perf_counter()
             image, factor = decode_image(data, self.min_pano_width, panorama=(kind == "pano"))
+            decode_ms = (time.perf_counter() - t0) * 1e3
             pose = gt_pose.pop(t_ns, None)
             info = gt_info.pop(t_ns, None)
             for old in [k for k in gt_pose if k < t_ns]:
@@ -93,7 +96,7 @@ class McapSource(FrameSource):
                 truth = GroundTruth(pose[0], pose[1], info.get("deck"), info.get("heading_deg"),
                                     info.get("scene"), info.get("frame"))
             return Frame(t_ns, image, kind, None, truth, source_id=f"{topic}#{log_seq}",
-                         decode_scale=factor)
+                         decode_scale=factor, decode_ms=decode_ms)
 
         count = 0
         for channel, schema, message in iter_messages(self.path, on_truncation=self._truncated):

@@ -59,6 +59,7 @@ class Frame:
     seq: int = 0
     source_id: str = ""
     decode_scale: int = 1          # the panorama was decoded at 1/decode_scale of its size
+    decode_ms: float = 0.0         # time spent decoding this frame (0 when the camera decodes)
 
 
 @dataclass
@@ -118,7 +119,7 @@ class FrameSource:
 
 
 def parse_speed(text: str | float | None) -> float | None:
-    """'1' real time, 'N' ×N, 'max' as fast as possible (None)."""
+    """'1' real time, 'N' ×N, 'max' as fast as possible (None). None (no flag) is real time."""
     if text is None:
         return 1.0
     if isinstance(text, (int, float)):
@@ -269,7 +270,10 @@ def open_source(spec: str, speed: float | str | None = 1.0,
     if not spec:
         raise UserError("--source is empty: give replay.mcap, a pano folder, v4l2:/dev/video0, "
                         "a video file or oak:")
-    speed_value = parse_speed(speed) if not isinstance(speed, float) else speed
+    # None (or 'max') is as fast as possible; a number is ×N; a string is parsed like --speed
+    speed_value = speed if speed is None or isinstance(speed, (int, float)) else parse_speed(speed)
+    if speed_value is not None and speed_value <= 0:
+        speed_value = None
     for module_name, matches in REGISTRY:
         if matches(spec):
             module = importlib.import_module(module_name)

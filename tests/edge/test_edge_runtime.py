@@ -54,6 +54,7 @@ def test_replay_into_the_log_and_the_report(scene, tmp_path, mcap_check):
     r = json.loads(report.read_text())
     assert r["processed"] == N - 1 and r["source_stats"]["decode_failures"] == 1
     assert r["dropped_stale"] == 0                    # max speed: lockstep, nothing dropped
+    assert r["wall_s"] < 1.0                          # not paced (real time would take 1.1 s)
     assert r["status"] == {"ok": N - 3, "coarse": 2, "lost": 0}
     assert r["accuracy"]["L2"]["frames"] == N - 1 and r["deck_accuracy"] == 1.0
     assert set(r["stages"]) >= {"decode", "crop", "stage1", "retrieval", "stage2", "e2e"}

@@ -92,8 +92,12 @@ def test_replay_is_paced_on_the_monotonic_clock(tmp_path):
     start = time.monotonic()
     assert len(list(open_source(str(path), speed="5"))) == 6
     fast = time.monotonic() - start
+    start = time.monotonic()
+    assert len(list(open_source(str(path), speed=None))) == 6      # max, as the runtime passes it
+    unpaced = time.monotonic() - start
     assert real_time >= 0.48                 # 5 periods of 100 ms at real time
     assert fast >= 0.095 and fast < real_time
+    assert unpaced < 0.095                   # no pacing at all (decoding 6 small JPEGs)
     assert parse_speed("max") is None and parse_speed("4") == 4.0 and parse_speed("1") == 1.0
     with pytest.raises(UserError, match="--speed"):
         parse_speed("fast")

@@ -1,0 +1,201 @@
+"""Edge runtime latency, throughput and memory, replaying 2048x1024 panoramas.
+
+    python bench/edge_latency.py [--bundle B] [--source S] [--threads 1] [--json PATH]
+
+Two passes over the same recording, side by side in one run:
+  1. real time (--speed 1, 5 Hz loop): end-to-end and per-stage latency, p50/p99. End to end is
+     the frame's own work: JPEG decode + crop + stage 1 + retrieval + stage 2 + outputs (log).
+     The time a decoded frame waits for the loop's next 5 Hz tick is `wait`, and
+     `capture_to_output` = e2e + wait.
+  2. as fast as possible (--speed max, every frame): throughput in frames/s.
+peak_rss_mb is the measuring process's peak RSS (it never imports torch).
+
+Without --bundle, `demo-out/bundle` is used when it exists; otherwise a stand-in is built once
+under .cache/bench-edge/ (in a subprocess, which needs the [train] extra): the real stage-1
+architecture (EfficientNet-Lite0 + GeM, 320x320, untrained weights, int8 QDQ via export/) and
+stage-2 network, and a synthetic map of --map-size references. The report says which was used.
+Without --source, a recording of synthetic 2048x1024 panoramas is made under .cache/bench-edge/.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CACHE = REPO / ".cache" / "bench-edge"
+DEMO_BUNDLE = REPO / "demo-out" / "bundle"
+
+
+# ------------------------------------------------------------------ inputs (made once, cached)
+def make_recording(path: Path, frames: int, period_ns: int = 100_000_000) -> Path:
+    """Synthetic 2048x1024 equirect JPEGs (textured, ~0.5-1 MB like a real pano) in MCAP."""
+    import cv2
+    import numpy as np
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from mcap.writer import Writer
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("foxglove.CompressedImage", "protobuf",
+                                build_file_descriptor_set(CompressedImage).SerializeToString())
+        ch = w.register_channel("/camera/pano", "protobuf", sid)
+        rng = np.random.default_rng(0)
+        base = cv2.resize(rng.integers(0, 255, (64, 128, 3), np.uint8), (2048, 1024))
+        for i in range(frames):
+            shift = (i * 24) % 2048
+            img = np.roll(base, shift, axis=1)
+            noise = rng.integers(0, 12, img.shape, np.uint8)   # sensor-like grain
+            img = cv2.add(img, noise)
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+            msg = CompressedImage(frame_id="camera", format="jpeg", data=buf.tobytes())
+            t = 1_000_000_000 + i * period_ns
+            msg.timestamp.FromNanoseconds(t)
+            w.add_message(ch, t, msg.SerializeToString(), t)
+        w.finish()
+    os.replace(tmp, path)
+    return path
+
+
+def build_standin(out: Path, map_size: int) -> None:
+    """Runs in a subprocess (imports torch): the real architectures, untrained, exported and
+    quantized by export/, with a synthetic map."""
+    import numpy as np
+    import torch
+
+    from proteus_edge.calib.equirect import CropSpec, crop
+    from proteus_edge.calib.ship import XHZ_DECKS, CoordNorm
+    from proteus_edge.export import onnx_export as ox
+    from proteus_edge.export.bundle import write_manifest
+    from proteus_edge.export.quantize import quantize_model
+    from proteus_edge.model.stage1 import Stage1Model
+    from proteus_edge.model.stage2 import Stage2Model
+
+    torch.manual_seed(0)
+    work = Path(tempfile.mkdtemp(prefix="bench-edge-"))
+    out.mkdir(parents=True, exist_ok=True)
+    s1 = Stage1Model("efficientnet_lite0", "gem", pretrained=False, input_size=320).eval()
+    fp32 = ox.export_stage1(s1, work / "s1.onnx", (320, 320))
+    pre = ox.prepare_for_quantization(fp32, work / "s1.pre.onnx")
+    rng = np.random.default_rng(0)
+    import cv2
+    calib = []
+    for i in range(32):
+        pano = cv2.resize(rng.integers(0, 255, (64, 128, 3), np.uint8), (2048, 1024))
+        c = crop(pano, CropSpec(60.0 * (i % 6), 0.0, 120.0, 320, 320))
+        calib.append(cv2.cvtColor(c, cv2.COLOR_BGR2RGB).transpose(2, 0, 1) / 255.0)
+    quantize_model(pre, out / "stage1.onnx", np.asarray(calib, np.float32))
+    s2 = Stage2Model(s1.feature_dim).eval()
+    ox.export_stage2(s2, out / "stage2.onnx", s1.feature_dim)
+    decks = rng.integers(0, 4, map_size)
+    xy = np.stack([rng.uniform(0, 120, map_size),
+                   rng.uniform(-10, 10, map_size) + np.array([-75, -25, 25, 75])[decks]], 1)
+    desc = rng.standard_normal((map_size, s1.descriptor_dim)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    feats = rng.standard_normal((map_size, s1.feature_dim)).astype(np.float32)
+    np.savez(out / "map.npz", descriptors=desc.astype(np.float16),
+             features=feats.astype(np.float16), positions=xy.astype(np.float32),
+             yaw=(np.arange(map_size) % 6 * 60).astype(np.int16), deck=decks.astype(np.int8),
+             source_ids=np.array([f"synthetic_{i}" for i in range(map_size)]))
+    (out / "calib.yaml").write_text("# stand-in bundle: no camera calibration\n")
+    write_manifest(out, {
+        "precision": "int8", "standin": "untrained weights, synthetic map (bench only)",
+        "contract": {"stage1": {"inputs": {"image": ["N", 3, 320, 320]},
+                                "outputs": {"descriptor": ["N", s1.descriptor_dim],
+                                            "feature": ["N", s1.feature_dim]}},
+                     "stage2": {"inputs": {"query_feature": [], "ref_features": [],
+                                           "ref_positions": [], "azimuths": []},
+                                "outputs": {"position": ["N", 2]}}},
+        "crop": {"hfov_deg": 120.0, "width": 320, "height": 320},
+        "coord_norm": CoordNorm.fit(xy).to_dict(), "decks": XHZ_DECKS.to_dict(),
+        "calibration": {"panorama_mount_yaw_deg": 0.0}, "latency_budget_ms": 50})
+
+
+# ------------------------------------------------------------------ measuring
+def measure(bundle_path: Path, source: str, threads: int, log_dir: Path) -> dict:
+    from proteus_edge.edge.bundle import load_bundle
+    from proteus_edge.edge.localizer import Localizer
+    from proteus_edge.edge.mcap_log import McapLog
+    from proteus_edge.edge.runtime import Runtime
+    from proteus_edge.edge.sources import min_pano_width_for_crop, open_source
+
+    bundle = load_bundle(bundle_path, contract=True)
+    need = min_pano_width_for_crop(bundle.crop.width, bundle.crop.hfov_deg)
+    passes = {}
+    for name, speed in (("real_time", 1.0), ("max", None)):
+        localizer = Localizer(bundle, threads=threads)
+        src = open_source(source, speed=speed, min_pano_width=need)
+        log = McapLog(log_dir / f"{name}.mcap")
+        rt = Runtime(localizer, src, log, rate=5.0, speed=speed, bundle_id=bundle.id)
+        rt.run()
+        log.close()
+        passes[name] = rt.report()
+    rt_rep, max_rep = passes["real_time"], passes["max"]
+    stages = {k: {"p50_ms": v["p50_ms"], "p99_ms": v["p99_ms"]}
+              for k, v in rt_rep["stages"].items()}
+    import resource
+    return {
+        "bundle": str(bundle_path), "bundle_precision": bundle.manifest.get("precision"),
+        "standin_bundle": bundle.manifest.get("standin"),
+        "map_size": len(localizer.source_ids), "crop": bundle.manifest["crop"],
+        "threads": threads, "source": source,
+        "e2e_p50_ms": rt_rep["e2e_p50_ms"], "e2e_p99_ms": rt_rep["e2e_p99_ms"],
+        "stages": stages, "frames_real_time": rt_rep["processed"],
+        "capture_to_output_p99_ms": rt_rep["stages"]["capture_to_output"]["p99_ms"],
+        "dropped_stale_real_time": rt_rep["dropped_stale"],
+        "throughput_fps": max_rep["throughput_fps"], "frames_max": max_rep["processed"],
+        "max_speed_stages": {k: {"p50_ms": v["p50_ms"], "p99_ms": v["p99_ms"]}
+                             for k, v in max_rep["stages"].items()},
+        "decode_scale": "reduced" if need < 1024 else "full",
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "torch_loaded": "torch" in sys.modules,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bundle", default=None)
+    ap.add_argument("--source", default=None)
+    ap.add_argument("--frames", type=int, default=120, help="frames of the synthetic recording")
+    ap.add_argument("--map-size", type=int, default=6000, help="stand-in map references")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--build-standin", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.build_standin:
+        build_standin(Path(args.build_standin), args.map_size)
+        return 0
+    os.environ.setdefault("PROTEUS_NO_PROGRESS", "1")
+    bundle = Path(args.bundle) if args.bundle else DEMO_BUNDLE
+    if args.bundle is None and not DEMO_BUNDLE.is_dir():
+        bundle = CACHE / f"standin-{args.map_size}"
+        if not (bundle / "manifest.json").is_file():
+            print(f"no demo bundle: building a stand-in at {bundle} (once)", file=sys.stderr)
+            subprocess.run([sys.executable, __file__, "--build-standin", str(bundle),
+                            "--map-size", str(args.map_size)], check=True)
+    source = args.source
+    if source is None:
+        rec = CACHE / f"panos-2048-{args.frames}.mcap"
+        if not rec.is_file():
+            make_recording(rec, args.frames)
+        source = str(rec)
+    with tempfile.TemporaryDirectory() as tmp:
+        result = measure(bundle, source, args.threads, Path(tmp))
+    print(json.dumps(result, indent=2))
+    if args.json:
+        from proteus_edge.report import write_json
+        write_json(args.json, result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -32,6 +32,8 @@ def register(sub) -> None:
                         "(default) or both")
     p.add_argument("--history-noise", type=float,
                    help="std (m) of noise on the previous-frame positions in training (default 0)")
+    p.add_argument("--tuples-per-epoch", type=int,
+                   help="stage-2 tuples drawn per epoch (CPU default 1600; 0 = all, as the paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache", default=".cache/model", help="folder for cached frozen activations")
     p.add_argument("--json", help="write the training report here")
@@ -60,7 +62,9 @@ def _train(args: argparse.Namespace) -> int:
             s1[key] = val
     s2 = {"ablate": args.ablate, "seed": args.seed}
     for key, val in (("epochs", args.epochs), ("lr", args.lr), ("r1_source", args.r1_source),
-                     ("history_noise", args.history_noise)):
+                     ("history_noise", args.history_noise),
+                     ("tuples_per_epoch", None if args.tuples_per_epoch is None
+                      else (args.tuples_per_epoch or None))):
         if val is not None:
             s2[key] = val
     report = main(args.data, args.out, args.stage, s1, s2, args.weights, args.cache, args.json,

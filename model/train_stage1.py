@@ -36,7 +36,7 @@ STAGE1_DEFAULTS = {
     "backbone": "efficientnet_lite0", "aggregator": "gem", "dim": 512, "mode": "tra",
     "epochs": 3, "trainable_blocks": 0, "batch": 32, "lr": 3e-4, "weight_decay": 1e-4,
     "margin": 0.1, "n_neg": 4, "neg_radius": 2.0, "anchors_per_epoch": 2000,
-    "augment": True, "seed": 0,
+    "augment": True, "anchor_pool": 2000, "seed": 0,
 }
 
 
@@ -100,15 +100,22 @@ def finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log) -
     model = split.model
     sub = CropTable([table.views[i] for i in train], table.xy[train], table.deck[train],
                     table.yaw[train], table.scene[train], table.index[train], table.split[train])
-    anchors_acts = (cached_activations(split, ds, sub, size, cache_dir, augmented=True,
-                                       seed=cfg["seed"], description="stage 1: augmented pass")
-                    if cfg["augment"] else acts[train])
     train_acts = acts[train]
     pos = positives_mask(sub.xy, sub.deck, sub.yaw, sub.xy, sub.deck, sub.yaw)
     np.fill_diagonal(pos, False)
     dist = np.linalg.norm(sub.xy[:, None] - sub.xy[None], axis=-1)
     neg_ok = (dist > cfg["neg_radius"]) | (sub.deck[:, None] != sub.deck[None])
-    has_pos = np.flatnonzero(pos.any(1) & neg_ok.any(1))
+    # Anchors come from a fixed pool whose augmented crops are cached once (the augmented
+    # frozen pass is the expensive part on a CPU).
+    has_pos = np.sort(rng.permutation(np.flatnonzero(pos.any(1) & neg_ok.any(1)))[:cfg["anchor_pool"]])
+    anchors_acts = torch.zeros((len(sub),) + tuple(train_acts.shape[1:]), dtype=train_acts.dtype)
+    if cfg["augment"]:
+        pool = CropTable([sub.views[i] for i in has_pos], sub.xy[has_pos], sub.deck[has_pos],
+                         sub.yaw[has_pos], sub.scene[has_pos], sub.index[has_pos], sub.split[has_pos])
+        anchors_acts[has_pos] = cached_activations(split, ds, pool, size, cache_dir, augmented=True,
+                                                   seed=cfg["seed"], description="stage 1: augmented pass")
+    else:
+        anchors_acts = train_acts
     params = split.trainable_parameters()
     for p in model.parameters():
         p.requires_grad_(False)

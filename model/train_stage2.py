@@ -33,8 +33,11 @@ STAGE2_DEFAULTS = {
     "min_lr": 1e-7, "dim": 768, "heads": 8, "tau": 10.0, "ablate": None,
     "lambda_abs": 1.0, "lambda_geo": 0.2, "lambda_cons": 0.3, "rho": 0.1,
     "r1_source": "retrieval", "topk": 5, "history_noise": 0.0, "seed": 0,
+    # CPU default: an epoch is a random subset of this many tuples (bounded time on 2 cores);
+    # None = every tuple every epoch, as the paper.
+    "tuples_per_epoch": 1600,
 }
-PAPER_SCHEDULE = {"epochs": 300, "lr": 2e-5, "warmup_frac": 0.1}
+PAPER_SCHEDULE = {"epochs": 300, "lr": 2e-5, "warmup_frac": 0.1, "tuples_per_epoch": None}
 
 
 def history_rows(table: CropTable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -122,7 +125,7 @@ def predict(model, table, feats, norm, q, r1, r2, r3, batch=256) -> np.ndarray:
 
 def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: CoordNorm,
                  cfg: dict, log=print) -> tuple[Stage2Model, dict]:
-    cfg = STAGE2_DEFAULTS | {k: v for k, v in cfg.items() if v is not None or k == "ablate"}
+    cfg = STAGE2_DEFAULTS | {k: v for k, v in cfg.items() if v is not None or k in ("ablate", "tuples_per_epoch")}
     rng = np.random.default_rng(cfg["seed"])
     torch.manual_seed(cfg["seed"])
     model = Stage2Model(feats.shape[1], cfg["dim"], cfg["heads"], cfg["tau"], cfg["ablate"])
@@ -132,7 +135,8 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
         raise UserError("no stage-2 training tuples: each scene needs at least 4 train frames")
     val = val_tuples(table, desc)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
-    steps_per_epoch = math.ceil(len(sampler) / cfg["batch"])
+    per_epoch = min(len(sampler), cfg["tuples_per_epoch"] or len(sampler))
+    steps_per_epoch = math.ceil(per_epoch / cfg["batch"])
     total = steps_per_epoch * cfg["epochs"]
     warm = max(1, int(cfg["warmup_frac"] * total))
     floor = cfg["min_lr"] / cfg["lr"]
@@ -149,7 +153,7 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
     t0 = time.time()
     for epoch in range(1, cfg["epochs"] + 1):
         model.train()
-        order = rng.permutation(len(sampler))
+        order = rng.permutation(len(sampler))[:per_epoch]
         losses = []
         for s in progress(range(0, len(order), cfg["batch"]), total=steps_per_epoch,
                           description=f"stage 2 epoch {epoch}/{cfg['epochs']}"):

@@ -115,6 +115,7 @@ class Runtime:
         self.stop_event = threading.Event()
         self.wall_s = 0.0
         self.paused = False
+        self.on_frame = None          # callback(estimate) after each processed frame (progress)
 
     # ------------------------------------------------------------------ outputs
     def link_changed(self, event: dict) -> None:
@@ -260,6 +261,8 @@ class Runtime:
                 t_out = time.perf_counter()
                 self._account(frame, est, latency, t_take - t_ready, t_out - t_loc,
                               t_out - t_take)
+                if self.on_frame is not None:
+                    self.on_frame(est)
         finally:
             capture.stop = True
             self.source.close()
@@ -343,6 +346,43 @@ class Runtime:
 
 
 # ---------------------------------------------------------------------- the command
+class _progress:
+    """A rich progress bar on stderr over the source's frames (total when the source knows it),
+    showing the last status; off with PROTEUS_NO_PROGRESS=1."""
+
+    def __init__(self, source):
+        self.source = source
+        self.bar = None
+
+    def __enter__(self):
+        if os.environ.get("PROTEUS_NO_PROGRESS") == "1":
+            return lambda est: None
+        import sys
+
+        from rich.console import Console
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                   TimeElapsedColumn)
+
+        total = self.source.expected_frames()
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(),
+                            MofNCompleteColumn(), TimeElapsedColumn(),
+                            TextColumn("{task.fields[status]}"),
+                            console=Console(file=sys.stderr))
+        self.bar.start()
+        task = self.bar.add_task("localizing", total=total, status="")
+        src = self.source
+
+        def advance(est):
+            self.bar.update(task, completed=src.stats.frames,
+                            status=f"{est.status} {est.deck} ({est.x:.1f}, {est.y:.1f})")
+        return advance
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.bar.stop()
+        return False
+
+
 def run_from_args(args) -> int:
     from proteus_edge.edge.bundle import load_bundle
     from proteus_edge.edge.localizer import Localizer
@@ -395,7 +435,9 @@ def run_from_args(args) -> int:
 
         old = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
-            runtime.run()
+            with _progress(source) as advance:
+                runtime.on_frame = advance
+                runtime.run()
         finally:
             for sig, handler in old.items():
                 signal.signal(sig, handler)

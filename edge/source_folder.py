@@ -76,6 +76,9 @@ class FolderSource(FrameSource):
     def __len__(self) -> int:
         return len(self.items)
 
+    def expected_frames(self) -> int | None:
+        return len(self.items)
+
     def _frames(self) -> Iterator[Frame]:
         for t_ns, path, kind, azimuth, truth in self.items:
             t0 = time.perf_counter()

@@ -61,6 +61,26 @@ class McapSource(FrameSource):
         self.path = path
         self.topic = topic
 
+    def expected_frames(self) -> int | None:
+        """Image messages per the summary; None for an unfinished file (no summary)."""
+        try:
+            from mcap.reader import make_reader
+
+            with open(self.path, "rb") as fh:
+                summary = make_reader(fh).get_summary()
+            if summary is None or summary.statistics is None:
+                return None
+            n = 0
+            for cid, count in summary.statistics.channel_message_counts.items():
+                ch = summary.channels.get(cid)
+                schema = summary.schemas.get(ch.schema_id) if ch is not None else None
+                if schema is not None and schema.name == IMAGE_SCHEMA and \
+                        (self.topic is None or ch.topic == self.topic):
+                    n += count
+            return n
+        except Exception:      # no summary, damaged footer: the bar just has no total
+            return None
+
     def _truncated(self, reason: str) -> None:
         self.stats.truncated = True
         self.stats.notes.append(f"recording ends mid-record ({reason}); replayed up to there")

@@ -91,6 +91,10 @@ class FrameSource:
     def _frames(self) -> Iterator[Frame]:
         raise NotImplementedError
 
+    def expected_frames(self) -> int | None:
+        """How many frames a recording holds, when known cheaply (for the progress bar)."""
+        return None
+
     def frames(self) -> Iterator[Frame]:
         pacer = None if self.live else Pacer(self.speed)
         seq = 0

@@ -19,6 +19,7 @@ def test_mcap_replay_carries_ground_truth_and_skips_a_corrupt_jpeg(tmp_path):
     path = tmp_path / "run.mcap"
     write_recording(path, n=6, corrupt={2})
     source = open_source(str(path), speed="max")
+    assert source.expected_frames() == 6          # from the summary, for the progress bar
     frames = list(source)
     assert [f.seq for f in frames] == [0, 1, 2, 3, 4]
     assert source.stats.decode_failures == 1 and source.stats.frames == 5
@@ -38,6 +39,7 @@ def test_unfinished_recording_replays_every_flushed_frame(tmp_path):
     path = tmp_path / "live.mcap"
     write_recording(path, n=5, finish=False)
     source = open_source(str(path), speed="max")
+    assert source.expected_frames() is None       # no summary to count from
     assert len(list(source)) == 5
     assert source.stats.truncated    # no footer: reported, not raised
 
@@ -115,6 +117,7 @@ def test_xhz_folder_replay_with_labels_and_a_broken_file(tmp_path):
     for spec in (tmp_path, tmp_path / "survey", tmp_path / "survey" / "008",
                  tmp_path / "survey" / "008" / "pano"):
         source = open_source(str(spec), speed="max")
+        assert source.expected_frames() == 4
         frames = list(source)
         assert [f.ground_truth.frame for f in frames] == [0, 2, 3]
         assert source.stats.decode_failures == 1

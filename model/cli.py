@@ -34,6 +34,7 @@ def register(sub) -> None:
                    help="std (m) of noise on the previous-frame positions in training (default 0)")
     p.add_argument("--tuples-per-epoch", type=int,
                    help="stage-2 tuples drawn per epoch (CPU default 1600; 0 = all, as the paper)")
+    p.add_argument("--stage1-from", help="with --stage 2: copy stage 1 from this models folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache", default=".cache/model", help="folder for cached frozen activations")
     p.add_argument("--json", help="write the training report here")
@@ -68,7 +69,7 @@ def _train(args: argparse.Namespace) -> int:
         if val is not None:
             s2[key] = val
     report = main(args.data, args.out, args.stage, s1, s2, args.weights, args.cache, args.json,
-                  args.paper_schedule)
+                  args.paper_schedule, args.stage1_from)
     print(f"models written to {args.out} in {report['total_s']} s")
     return 0
 

@@ -85,3 +85,19 @@ def test_eval_bad_input_is_one_clear_error(trained, tmp_path, capsys):
                 "--cache", str(cache)]) == 2
     assert "stage1.json is missing" in capsys.readouterr().err
     assert cli(["train", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "M")]) == 2
+
+
+def test_ablation_shares_stage1_and_fills_the_ablation_table(trained):
+    data, M, cache, out = trained
+    M_loc = out / "M_loc"
+    assert cli(["train", "--data", str(data), "--out", str(M_loc), "--stage", "2",
+                "--stage1-from", str(M), "--ablate", "loc", "--epochs", "1",
+                "--cache", str(cache)]) == 0
+    assert (M_loc / "stage1.pt").read_bytes() == (M / "stage1.pt").read_bytes()
+    assert json.loads((M_loc / "stage2.json").read_text())["ablate"] == "loc"
+    path = out / "eval-abl.json"
+    assert cli(["eval", "--data", str(data), "--models", str(M), str(M_loc),
+                "--cache", str(cache), "--json", str(path)]) == 0
+    r = json.loads(path.read_text())
+    assert "| Full model |" in r["markdown"] and "| w/o Loc |" in r["markdown"]
+    assert r["others"][0]["ablate"] == "loc"

@@ -154,3 +154,48 @@ def test_bad_bundle_and_source_are_refused_at_start(scene, tmp_path):
     assert r.returncode == 2 and "no such MCAP file" in r.stderr
     r = _run(["--source", str(rec)], cwd=tmp_path)     # default bundle not built yet
     assert r.returncode == 2 and "make demo" in r.stderr
+
+
+def test_mavlink_output_decoded_by_pymavlink(scene, tmp_path):
+    import socket
+
+    from pymavlink import mavutil
+
+    rec, bundle = scene
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.settimeout(0.2)
+    packets, stop = [], threading.Event()
+
+    def listen():
+        while not stop.is_set():
+            try:
+                packets.append(sock.recv(65536))
+            except OSError:
+                continue
+
+    thread = threading.Thread(target=listen, daemon=True)
+    thread.start()
+    report = tmp_path / "m.json"
+    try:
+        result = _run(["--bundle", str(bundle), "--source", str(rec), "--speed", "max",
+                       "--mavlink", f"udpout:127.0.0.1:{port}", "--json", str(report)])
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        thread.join(2)
+        sock.close()
+    assert result.returncode == 0, result.stderr
+    parser = mavutil.mavlink.MAVLink(None)
+    msgs = []
+    for p in packets:
+        msgs.extend(parser.parse_buffer(p) or [])
+    vpe = [m for m in msgs if m.get_type() == "VISION_POSITION_ESTIMATE"]
+    decks = [m for m in msgs if m.get_type() == "NAMED_VALUE_INT" and m.name == "DECK"]
+    r = json.loads(report.read_text())
+    assert len(vpe) == r["status"]["ok"] + r["status"]["coarse"] == N - 1
+    assert len(decks) == N - 1 and all(m.value == 2 for m in decks)
+    # ship y (deck offset removed) -> NED east = -y
+    x0, y0 = truth_xy(0)
+    assert vpe[0].x == pytest.approx(x0, abs=1e-3) and vpe[0].y == pytest.approx(-(y0 - 25.0), abs=1e-3)

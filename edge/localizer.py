@@ -186,6 +186,11 @@ class Localizer:
             from proteus_edge.calib.camera import load_calib
         except ImportError:
             return None
+        import yaml
+
+        doc = yaml.safe_load(path.read_text()) if path.is_file() else None
+        if not isinstance(doc, dict) or doc.get("camera") is None:
+            return None      # a panorama-only bundle: no perspective camera to reproject
         try:
             return load_calib(path)[0]
         except UserError as exc:
@@ -289,14 +294,15 @@ class Localizer:
                       borderMode=cv2.BORDER_WRAP, dst=self._crop)
             azimuth = self.pano_yaw_deg if frame.azimuth_deg is None else frame.azimuth_deg
             return self._crop, azimuth
-        if (image.shape[1], image.shape[0]) == (self.spec0.width, self.spec0.height) and \
-                self.camera is None:
-            # already a map-style crop (e.g. a replay of dataset crops)
+        size = (image.shape[1], image.shape[0])
+        crop_size = (self.spec0.width, self.spec0.height)
+        if size == crop_size and (self.camera is None or
+                                  (self.camera.width, self.camera.height) != crop_size):
+            # already a map-style crop (dataset crops, the bundle's selftest frames)
             return image, 0.0 if frame.azimuth_deg is None else frame.azimuth_deg
         if self.camera is None:
             raise UserError("a perspective frame needs the camera calibration (calib.yaml in "
                             "the bundle) to be reprojected to the map's crop")
-        size = (image.shape[1], image.shape[0])
         cam_crop = self._camera_crops.get(size)
         if cam_crop is None:
             from proteus_edge.calib.camera import undistort_to_crop

@@ -91,6 +91,10 @@ def test_perspective_frame_goes_through_the_camera_calibration(bundle_dir):
     assert crop.shape == (64, 64, 3) and azimuth == 0.0
     assert crop[32, 20, 0] == 200 and crop[32, 44, 0] == 90      # left stays left
     assert crop[32, 1].max() == 0        # a 90° camera does not see the 120° crop's edges
+    # an image already in the map's crop geometry (dataset crops, selftest frames) passes as is
+    ready = np.full((64, 64, 3), 7, np.uint8)
+    same, az = loc.make_query(Frame(0, ready, "perspective", 60.0, None, 0))
+    assert same is ready and az == 60.0
     with pytest.raises(UserError, match="calib.yaml is for 320x240"):
         loc.make_query(Frame(0, np.zeros((100, 100, 3), np.uint8), "perspective", None, None, 0))
 

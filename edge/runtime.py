@@ -229,6 +229,9 @@ class Runtime:
                         in_gap = True
                         self.stats.gaps += 1
                         log.warning("camera gap: no frame for %.1f s", now - last_frame)
+                        if self.serial is not None:   # the heartbeat tells the controller
+                            from proteus_edge.firmware_bridge.protocol import State
+                            self.serial.state = State.DEGRADED
                     continue
                 in_gap = False
                 last_frame = now

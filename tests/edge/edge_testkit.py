@@ -38,7 +38,8 @@ def truth_xy(i: int) -> tuple[float, float]:
 def write_recording(path: Path, n: int = 6, width: int = 512, height: int = 256,
                     period_ns: int = 100_000_000, corrupt: set[int] = frozenset(),
                     topic: str = "/camera/pano", chunk_size: int = 64 * 1024,
-                    finish: bool = True, with_truth: bool = True) -> list[bytes]:
+                    finish: bool = True, with_truth: bool = True,
+                    times_ns: list[int] | None = None) -> list[bytes]:
     """Write an MCAP recording of `n` frames; frames in `corrupt` carry garbage instead of a JPEG.
     Returns the image payloads in order. `finish=False` leaves it without summary/footer."""
     payloads = []
@@ -55,7 +56,7 @@ def write_recording(path: Path, n: int = 6, width: int = 512, height: int = 256,
     info_ch = writer.register_channel("/ground_truth/info", "json", writer.register_schema(
         "proteus.GroundTruthInfo", "jsonschema", json.dumps({"type": "object"}).encode()))
     for i in range(n):
-        t = T0_NS + i * period_ns
+        t = T0_NS + (times_ns[i] if times_ns is not None else i * period_ns)
         data = b"\xff\xd8\xff\xe0 not really a jpeg" + bytes(range(50)) if i in corrupt \
             else jpeg(pano_image(i, width, height))
         payloads.append(data)

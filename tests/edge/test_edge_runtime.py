@@ -84,6 +84,19 @@ def test_real_time_latest_frame_wins(scene, tmp_path):
     assert r["wall_s"] >= 1.3                              # paced at real time
 
 
+def test_a_camera_gap_is_counted_and_the_run_goes_on(scene, tmp_path):
+    rec, bundle = scene
+    gap = tmp_path / "gap.mcap"
+    times = [i * 200_000_000 for i in range(4)] + [2_200_000_000 + i * 200_000_000 for i in range(3)]
+    write_recording(gap, n=7, times_ns=times)         # 1.6 s without a frame in the middle
+    report = tmp_path / "g.json"
+    result = _run(["--bundle", str(bundle), "--source", str(gap), "--json", str(report)])
+    assert result.returncode == 0, result.stderr
+    r = json.loads(report.read_text())
+    assert r["camera_gaps"] == 1 and r["processed"] + r["dropped_stale"] == 7 and r["processed"] >= 5
+    assert "camera gap" in result.stderr
+
+
 def test_serial_feed_gets_one_pose_per_processed_frame(scene, tmp_path):
     rec, bundle = scene
     master, slave = os.openpty()
@@ -126,7 +139,8 @@ def test_serial_feed_gets_one_pose_per_processed_frame(scene, tmp_path):
     assert links and links[0]["state"] == "open"
 
 
-def test_sigterm_stops_cleanly_with_a_finished_log(scene, tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_stops_cleanly_with_a_finished_log(scene, tmp_path, signum):
     rec, bundle = scene
     long = tmp_path / "long.mcap"
     write_recording(long, n=100, period_ns=100_000_000)    # 10 s at real time
@@ -135,7 +149,7 @@ def test_sigterm_stops_cleanly_with_a_finished_log(scene, tmp_path):
                              "--source", str(long), "--log", str(log), "--json", str(report)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(3.0)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signum)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     r = json.loads(report.read_text())

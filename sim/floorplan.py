@@ -1,0 +1,58 @@
+"""Floor plan per deck (PNG) with the walked routes drawn: rooms from the lighting room grid,
+walls where neighbouring cells belong to different rooms, one colour per run."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+COLOURS = [(200, 60, 20), (20, 140, 230), (40, 170, 60), (160, 40, 180)]   # BGR per run
+
+
+def draw_deck(vessel, runs, level: str) -> np.ndarray:
+    import cv2
+
+    g = vessel.grid
+    li = g.levels.index(level)
+    rooms = g.grid[li]
+    img = np.full(rooms.shape + (3,), 255, np.uint8)
+    img[rooms > 0] = (235, 235, 235)
+    wall = np.zeros_like(rooms, bool)
+    wall[:, 1:] |= rooms[:, 1:] != rooms[:, :-1]
+    wall[1:, :] |= rooms[1:, :] != rooms[:-1, :]
+    img[wall] = (60, 60, 60)
+    img = img[::-1].copy()                               # image up = ship +Y (port is down)
+    scale = 1.0 / g.RES
+
+    def px(x, y):
+        return int(round((x - g.x0) * scale)), int(round(rooms.shape[0] - 1 - (y - g.y0) * scale))
+
+    for i, run in enumerate(runs):
+        pts = [px(p.x, p.y) for p in run.poses if p.deck == level]
+        if len(pts) > 1:
+            cv2.polylines(img, [np.array(pts, np.int32)], False, COLOURS[i % len(COLOURS)], 2, cv2.LINE_AA)
+            cv2.circle(img, pts[0], 5, COLOURS[i % len(COLOURS)], -1)
+    pad = np.full((60, img.shape[1], 3), 255, np.uint8)
+    img = np.concatenate([pad, img])
+    from proteus_edge.calib.ship import XHZ_DECKS
+    scenes = "/".join(XHZ_DECKS.by_name(level).scenes)
+    cv2.putText(img, f"{level} (scene {scenes})  1 m = {int(scale)} px, +x right, +y up",
+                (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    x = 10
+    for i, run in enumerate(runs):
+        cv2.putText(img, run.name, (x, 48), cv2.FONT_HERSHEY_SIMPLEX, 0.55, COLOURS[i % len(COLOURS)], 2)
+        x += 140
+    return img
+
+
+def draw_all(vessel, runs, out_dir: Path) -> list[Path]:
+    import cv2
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for level in ("L0", "L1", "L2", "L3"):
+        p = out_dir / f"{level}.png"
+        cv2.imwrite(str(p), draw_deck(vessel, runs, level))
+        paths.append(p)
+    return paths

@@ -1,0 +1,268 @@
+"""`proteus-edge sim`: generate the synthetic vessel's dataset, recordings and reports.
+
+    main(preset, seed, out, size=None, workers=2) -> report dict
+
+Frames are rendered by worker processes, each with its own vessel copy and a numpy Generator
+seeded by (seed, run, frame), so the output does not depend on the number of workers. Workers
+write the XHZ images; the main process writes labels.csv and the MCAP logs in frame order.
+A complete output carries a DONE marker (preset, seed, sizes, generator version), written last;
+re-running with the same arguments skips the work, a partial output is regenerated.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from proteus_edge.calib.ship import XHZ_DECKS
+
+OUTPUTS = ("vessel.json", "survey", "runs", "recordings", "floorplans", "report.json", "DONE")
+XHZ_JPEG_QUALITY = 92
+CROP_HFOV = 120.0
+
+
+def generator_version() -> str:
+    """Package version + a hash of the simulator's source: any code change invalidates caches."""
+    from proteus_edge import __version__
+
+    h = hashlib.sha256()
+    for p in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    return f"{__version__}+sim.{h.hexdigest()[:12]}"
+
+
+def parse_size(text: str | None) -> tuple[int, int] | None:
+    from proteus_edge.errors import UserError
+
+    if not text:
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--size {text!r}: expected WIDTHxHEIGHT, e.g. 2048x1024") from None
+    if w != 2 * h or w < 64 or w > 8192:
+        raise UserError(f"--size {text}: an equirectangular panorama is twice as wide as high "
+                        f"(64..8192 wide), e.g. 1024x512")
+    return w, h
+
+
+# ---------------------------------------------------------------------- worker side
+_W: dict = {}
+
+
+def _worker_init(seed: int, vessel_params: dict, runs: list[dict], crop_size: int,
+                 xhz_size: tuple[int, int]) -> None:
+    from proteus_edge.sim.vessel import Vessel, VesselParams
+
+    _W.clear()
+    _W["vessel"] = Vessel(seed, VesselParams(**vessel_params))
+    _W["runs"] = runs
+    _W["seed"] = seed
+    _W["crop"] = crop_size
+    _W["xhz_size"] = tuple(xhz_size)
+    _W["scenes"] = {}
+
+
+def _scene_for_run(ri: int):
+    from proteus_edge.sim.render import RenderScene
+
+    if ri not in _W["scenes"]:
+        run = _W["runs"][ri]
+        v = _W["vessel"]
+        _W["scenes"][ri] = (RenderScene(v, v.geometry(run["doors"], run["carts"])),
+                            run["lighting"])
+    return _W["scenes"][ri]
+
+
+def _render_task(task: tuple) -> tuple:
+    """Render one frame: camera image -> MCAP JPEG bytes, XHZ pano + six crops on disk."""
+    import cv2
+
+    from proteus_edge.calib.equirect import six_views
+    from proteus_edge.sim import camera
+    from proteus_edge.sim.render import render_pano
+    from proteus_edge.xhz import frame_filename
+
+    ri, frame, scene_id, x, y, z, heading, speed, yaw_rate, xhz_root = task
+    run = _W["runs"][ri]
+    t0 = time.perf_counter()
+    scene, light = _scene_for_run(ri)
+    w, h = run["size"]
+    hdr = render_pano(scene, (x, y, z), heading, w, h, light)
+    t_render = time.perf_counter() - t0
+    rng = np.random.default_rng([_W["seed"], ri, frame])
+    img = camera.expose(hdr, run["sensor"], rng, yaw_rate, speed)
+    data = camera.jpeg(img, run["sensor"].jpeg_quality)           # the camera's stream
+    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    name = frame_filename(scene_id, frame)
+    root = Path(xhz_root) / scene_id
+    xw, xh = _W["xhz_size"]
+    if (w, h) == (xw, xh):
+        pano_bytes = data
+    else:
+        pano_bytes = camera.jpeg(cv2.resize(decoded, (xw, xh), interpolation=cv2.INTER_AREA),
+                                 XHZ_JPEG_QUALITY)
+    (root / "pano").mkdir(parents=True, exist_ok=True)
+    (root / "pano" / name).write_bytes(pano_bytes)
+    for yaw, view in six_views(decoded, CROP_HFOV, _W["crop"]).items():
+        (root / f"yaw_{yaw}").mkdir(exist_ok=True)
+        (root / f"yaw_{yaw}" / name).write_bytes(camera.jpeg(view, XHZ_JPEG_QUALITY))
+    return ri, frame, data, t_render, time.perf_counter() - t0
+
+
+# ---------------------------------------------------------------------- main side
+def _done_marker(cfg: dict, seed: int) -> dict:
+    return {"preset": cfg["name"], "seed": seed, "survey_size": list(cfg["survey_size"]),
+            "replay_size": list(cfg["replay_size"]), "crop_size": cfg["crop_size"],
+            "generator_version": generator_version()}
+
+
+def _clean(out: Path) -> None:
+    for name in OUTPUTS:
+        p = out / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None = None,
+         workers: int = 2, show_progress: bool = True, json_path: str | Path | None = None) -> dict:
+    from proteus_edge.report import progress, write_json
+    from proteus_edge.sim import difficulty, floorplan, presets
+    from proteus_edge.sim.runs import make_runs
+    from proteus_edge.sim.vessel import Vessel, VesselParams
+    from proteus_edge.sim.writer import McapRunWriter, XHZRunWriter
+
+    cfg = presets.get(preset)
+    if size is not None:
+        cfg["survey_size"] = tuple(size)
+    out = Path(out)
+    marker = _done_marker(cfg, seed)
+    done = out / "DONE"
+    if done.is_file():
+        try:
+            same = json.loads(done.read_text()) == marker
+        except (OSError, ValueError):
+            same = False
+        if same and (out / "report.json").is_file():
+            report = json.loads((out / "report.json").read_text())
+            report["cached"] = True
+            write_json(json_path, report)
+            return report
+    _clean(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+
+    vessel = Vessel(seed, VesselParams(**cfg["vessel"]))
+    runs = make_runs(vessel, cfg, seed)
+    stride = int(cfg["frame_stride"])
+    xhz_size = tuple(cfg["survey_size"])
+    t_plan = time.perf_counter() - t_start
+
+    vessel_json = {
+        "preset": cfg["name"], "seed": seed, "generator_version": marker["generator_version"],
+        "sizes": {"survey_pano": list(cfg["survey_size"]), "replay_pano": list(cfg["replay_size"]),
+                  "xhz_pano": list(xhz_size), "crop": [cfg["crop_size"], cfg["crop_size"]]},
+        "crop_hfov_deg": CROP_HFOV, "crop_size": cfg["crop_size"], "frame_rate_hz": 5.0,
+        "frame_stride": stride, "decks": XHZ_DECKS.to_dict(),
+        "heading_convention": "heading_deg: the panorama's forward direction (centre column) in the "
+                              "ship frame, degrees counter-clockwise from ship +X about +Z",
+        "coordinates": "x, y metres in the ship frame with the deck Y offset applied; cam_z = camera "
+                       "height above its deck floor",
+        "open_deck": "open-deck segments are filed under the deck they are attached to: the L2 front "
+                     "deck under scene 008, the L3 bridge-wing walkway under scene 018",
+        "vessel": vessel.summary(),
+        "runs": {r.name: r.conditions() for r in runs},
+    }
+    write_json(out / "vessel.json", vessel_json)
+
+    # tasks in output order: run by run, frame by frame
+    tasks, per_run = [], {}
+    for ri, run in enumerate(runs):
+        xhz_root = out / "survey" if run.kind == "survey" else out / "runs" / run.name
+        sel = run.poses[::stride]
+        per_run[run.name] = len(sel)
+        for p in sel:
+            tasks.append((ri, p.frame, p.scene, p.x, p.y, p.z_cam, p.heading_deg, p.speed,
+                          p.yaw_rate_dps, str(xhz_root)))
+    run_dicts = [{"size": tuple(r.size), "doors": r.doors, "carts": r.carts, "sensor": r.sensor,
+                  "lighting": r.lighting(vessel)} for r in runs]
+    pose_of = {(ri, p.frame): p for ri, r in enumerate(runs) for p in r.poses}
+
+    writers_x = {r.name: XHZRunWriter(out / "survey" if r.kind == "survey" else out / "runs" / r.name)
+                 for r in runs}
+    writers_m = {r.name: McapRunWriter(out / "recordings" / f"{r.name}.mcap", r.name) for r in runs}
+    render_s = {r.name: 0.0 for r in runs}
+    frame_s = {r.name: 0.0 for r in runs}
+
+    def consume(results):
+        for ri, frame, data, t_render, t_frame in results:
+            run = runs[ri]
+            lab = label_fields(run, pose_of[(ri, frame)])
+            writers_x[run.name].add(**lab)
+            writers_m[run.name].add(lab["timestamp_ms"] * 1_000_000, data, lab["x"], lab["y"],
+                                    lab["cam_z"], lab["heading_deg"], lab["deck"], lab["scene_id"],
+                                    frame)
+            render_s[run.name] += t_render
+            frame_s[run.name] += t_frame
+
+    t_render0 = time.perf_counter()
+    init_args = (seed, cfg["vessel"], run_dicts, cfg["crop_size"], xhz_size)
+    bar = (lambda it: progress(it, total=len(tasks), description="sim: rendering")) if show_progress \
+        else (lambda it: it)
+    if workers <= 1:
+        _worker_init(*init_args)
+        consume(bar(_render_task(t) for t in tasks))
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(workers, initializer=_worker_init, initargs=init_args) as pool:
+            consume(bar(pool.imap(_render_task, tasks, chunksize=1)))
+    for w in writers_x.values():
+        w.close()
+    for w in writers_m.values():
+        w.close()
+    t_render_total = time.perf_counter() - t_render0
+
+    t0 = time.perf_counter()
+    floorplan.draw_all(vessel, runs, out / "floorplans")
+    t_floor = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    diff = difficulty.report(out, [r.name for r in runs if r.kind == "inspect"])
+    t_diff = time.perf_counter() - t0
+    total = time.perf_counter() - t_start
+    report = {
+        "preset": cfg["name"], "seed": seed, "out": str(out), "cached": False,
+        "generator_version": marker["generator_version"], "workers": workers,
+        "frames": per_run, "frames_total": len(tasks),
+        "survey_panoramas": per_run.get("survey", 0),
+        "times_s": {"total": round(total, 2), "planning": round(t_plan, 2),
+                    "rendering_wall": round(t_render_total, 2), "floorplans": round(t_floor, 2),
+                    "difficulty": round(t_diff, 2),
+                    "render_cpu_per_run": {k: round(v, 2) for k, v in render_s.items()},
+                    "frame_cpu_per_run": {k: round(v, 2) for k, v in frame_s.items()}},
+        "panoramas_per_second": round(len(tasks) / max(t_render_total, 1e-9), 3),
+        "difficulty": diff,
+    }
+    write_json(out / "report.json", report)
+    write_json(json_path, report)
+    done.write_text(json.dumps(marker))
+    return report
+
+
+def label_fields(run, p) -> dict:
+    """The labels.csv row (and MCAP ground truth) of pose `p` of `run`: ship-frame x, y with the
+    deck offset applied, capture time in ms, camera height above the deck floor."""
+    from proteus_edge.sim.vessel import LEVEL_Z
+
+    x, y = XHZ_DECKS.to_ship(p.deck, p.x, p.y)
+    return {"scene_id": p.scene, "frame": p.frame, "x": x, "y": y,
+            "timestamp_ms": run.start_ms + int(round(p.t_s * 1000)), "deck": p.deck,
+            "heading_deg": p.heading_deg, "cam_z": p.z_cam - LEVEL_Z[p.deck], "run": run.name}

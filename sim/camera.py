@@ -91,8 +91,15 @@ def expose(hdr: np.ndarray, s: SensorSettings, rng: np.random.Generator,
     # sensor noise (in linear units after gain: worse at high gain)
     sigma = np.sqrt(np.maximum(img, 0.0) * s.shot_noise * gain + (s.read_noise * gain) ** 2)
     img += rng.standard_normal(img.shape, dtype=np.float32) * sigma
-    out = _srgb(_filmic(np.maximum(img, 0.0)))
-    return (np.clip(out, 0.0, 1.0)[..., ::-1] * 255.0 + 0.5).astype(np.uint8)
+    # filmic curve + sRGB encoding through one lookup table (the curve saturates at x = 16)
+    idx = np.minimum(np.maximum(img, 0.0) * np.float32(_LUT_SCALE), _LUT_SIZE - 1).astype(np.int32)
+    return _TONE_LUT[idx[..., ::-1]]
+
+
+_LUT_SIZE = 1 << 16
+_LUT_SCALE = (_LUT_SIZE - 1) / 16.0
+_TONE_LUT = (np.clip(_srgb(_filmic(np.arange(_LUT_SIZE) / _LUT_SCALE)), 0.0, 1.0) * 255.0 + 0.5
+             ).astype(np.uint8)
 
 
 def jpeg(img_bgr: np.ndarray, quality: int) -> bytes:

@@ -20,19 +20,22 @@ PRESETS: dict[str, dict] = {
         "frame_stride": 8,          # render every 8th 5 Hz sample (timestamps stay true)
         "survey_cabins": 1,
         "survey_passes": 1,
+        "engine_laps": 1,           # laps of the engine-room loop in the survey
         "inspections": ["inspect_01", "inspect_02"],
         "inspect_scale": 0.5,       # fraction of the full inspection routes walked
     },
     "demo": {
-        "vessel": {"modules": 7, "engine_length": 22.0, "open_deck_length": 8.0},
+        "vessel": {"modules": 5, "engine_length": 16.0, "open_deck_length": 7.0},
         "survey_size": (1024, 512),
         "replay_size": (2048, 1024),
         "crop_size": 320,
         "frame_stride": 1,
-        "survey_cabins": 2,
+        "survey_cabins": 1,
+        "survey_cabin_decks": ["L1", "L3"],
         "survey_passes": 1,
+        "engine_laps": 2,
         "inspections": ["inspect_01", "inspect_02"],
-        "inspect_scale": 0.5,
+        "inspect_scale": 0.2,
     },
     "xhz": {
         "vessel": {"modules": 10, "engine_length": 30.0, "open_deck_length": 9.0},
@@ -40,8 +43,9 @@ PRESETS: dict[str, dict] = {
         "replay_size": (2048, 1024),
         "crop_size": 320,
         "frame_stride": 1,
-        "survey_cabins": 3,
+        "survey_cabins": 2,
         "survey_passes": 2,
+        "engine_laps": 3,
         "inspections": ["inspect_01", "inspect_02", "inspect_03"],
         "inspect_scale": 1.0,
     },

@@ -159,7 +159,7 @@ class RenderScene:
             rad[em] = alb[em] * 0.05 + col * tint * on[:, None]
         return rad
 
-    LAMP_RANGE = 8.0      # metres; lamps are faded out to zero at this distance
+    LAMP_RANGE = 7.0      # metres; lamps are faded out to zero at this distance
 
     def _lamp_light(self, P, N, room, cam, light: Lighting) -> np.ndarray:
         """Irradiance from the lamps of each point's own room. Points are sorted by (room, x) so
@@ -187,10 +187,10 @@ class RenderScene:
                 Lx, Ly, Lz = lx - px[lo:hi], ly - py[lo:hi], lz - pz[lo:hi]
                 d2 = Lx * Lx + Ly * Ly + Lz * Lz + np.float32(0.05)
                 inv = 1.0 / np.sqrt(d2)
-                cos = (Lx * nx[lo:hi] + Ly * ny[lo:hi] + Lz * nz[lo:hi]) * inv
-                down = 0.35 + 0.65 * np.clip(Lz * inv, 0.0, 1.0)          # fixtures shine down
-                win = np.clip(1.0 - d2 / R2, 0.0, 1.0)
-                f = np.maximum(cos, 0.0) * down * win * win / d2
+                cos = np.maximum((Lx * nx[lo:hi] + Ly * ny[lo:hi] + Lz * nz[lo:hi]) * inv, 0.0)
+                down = 0.35 + 0.65 * np.maximum(Lz * inv, 0.0)             # fixtures shine down
+                win = np.maximum(1.0 - d2 * (1.0 / R2), 0.0)
+                f = cos * down * win * win * (inv * inv)
                 acc[:, lo:hi] += self.lamp_col[li][:, None] * f[None, :]
             # bounce light: a share of the room's lamps that are on
             amb = self.room_ambient[r] * self.lamp_col[on].sum(0) / max(1, len(in_room))

@@ -116,7 +116,7 @@ class Planner:
             stops = {2: stop}
         else:
             x = self.v.anchors["open_L3"]["x"]
-            loop = [(x, 1.5), (x, 5.8), (x, 1.0), (x, -1.5), (x, -5.8), (x, -1.0)]
+            loop = [(x, 1.5), (x, 5.2), (x, 1.0), (x, -1.5), (x, -5.2), (x, -1.0)]
             stops = {1: stop, 4: stop * 0.7}
         if reverse:
             loop = [(px, -py) for px, py in loop]

@@ -74,16 +74,17 @@ def _cabin_choice(vessel: Vessel, n: int, rng: np.random.Generator) -> list[tupl
 
 def survey_steps(vessel: Vessel, cfg: dict, rng: np.random.Generator) -> list:
     Lc = vessel.Lc
-    steps: list = [("start", "L0"), ("engine_loop", {}), ("stairs", "L0", True)]
+    steps: list = [("start", "L0")] + [("engine_loop", {})] * cfg["engine_laps"] + [("stairs", "L0", True)]
     for lvl in LIVING:
         for p in range(cfg["survey_passes"]):
             cabins = _cabin_choice(vessel, cfg["survey_cabins"], np.random.default_rng([vessel.seed, 9, p]))
-            for k, s in sorted(cabins, key=lambda c: -c[0]):
-                steps.append(("cabin", lvl, k, s))
+            if lvl in cfg.get("survey_cabin_decks", LIVING):
+                for k, s in sorted(cabins, key=lambda c: -c[0]):
+                    steps.append(("cabin", lvl, k, s))
             if lvl == "L1":
                 steps.append(("corridor", lvl, 1.0, -0.2))
             else:
-                steps.append(("open_deck", lvl, {"reverse": p % 2 == 1}))
+                steps.append(("open_deck", lvl, {"reverse": p % 2 == 1, "stop": 1.5}))
             steps.append(("corridor", lvl, Lc - 0.4, 0.2))
         steps.append(("landing", lvl))
         if lvl != "L3":
@@ -95,8 +96,10 @@ def inspection_steps(name: str, vessel: Vessel, scale: float) -> list:
     Lc, m = vessel.Lc, vessel.params.modules
     k_mid = max(0, int(m * 0.6))
     if name == "inspect_01":     # afternoon: L1 corridor -> stairs -> L2 corridor (-> open deck)
-        steps = [("at", "L1", Lc * (1 - 0.6 * scale)), ("cabin", "L1", k_mid, 1), ("landing", "L1"),
-                 ("stairs", "L1", True)]
+        steps = [("at", "L1", Lc * (1 - 0.6 * scale))]
+        if scale >= 0.5:
+            steps.append(("cabin", "L1", k_mid, 1))
+        steps += [("landing", "L1"), ("stairs", "L1", True)]
         if scale >= 1:
             steps += [("open_deck", "L2", {"reverse": True}), ("landing", "L2"),
                       ("stairs", "L1", False), ("stairs", "L0", False), ("engine_loop", {"reverse": True})]
@@ -104,7 +107,7 @@ def inspection_steps(name: str, vessel: Vessel, scale: float) -> list:
             steps += [("corridor", "L2", Lc * (1 - 0.35 * scale), -0.1)]
         return steps
     if name == "inspect_02":     # night: out onto the open deck of L2, then down to the engine room
-        steps = [("at", "L2", min(Lc - 1.0, 1.0 + 2 * MODULE * scale)), ("open_deck", "L2", {})]
+        steps = [("at", "L2", min(Lc - 1.0, 1.5 + 2 * MODULE * scale)), ("open_deck", "L2", {"stop": 1.5})]
         if scale >= 1:
             steps += [("landing", "L2"), ("stairs", "L2", True), ("open_deck", "L3", {"reverse": True}),
                       ("landing", "L3"), ("stairs", "L2", False), ("stairs", "L1", False),
@@ -150,7 +153,7 @@ def make_runs(vessel: Vessel, cfg: dict, seed: int) -> list[RunSpec]:
         38.0, float(rng.uniform(-180, 180)), 1.0, (1.0, 1.0, 1.0), [],
         SensorSettings(exposure_bias=1.0, max_gain=8.0, exposure_time_s=1 / 120, read_noise=0.003,
                        shot_noise=0.0006, wb_error=(1.0, 1.0, 1.0), seam_gain=1.02, jpeg_quality=92),
-        WalkStyle(cam_height=1.70, offset=0.0, speed=1.1, drift_deg=12.0),
+        WalkStyle(cam_height=1.70, offset=0.0, speed=1.3, drift_deg=12.0),
         open_survey, [{"level": "L1", "x": Lc * 0.35 + 0.5, "s": -1},
                       {"level": "L2", "x": Lc * 0.7 + 0.5, "s": 1, "kind": "laundry"}], steps))
     presets = {

@@ -295,7 +295,8 @@ class Vessel:
         b.box((-0.1, -0.45, zb + 2.05), (0.05, 0.45, zb + 2.75), front)
         self.doors[f"{lvl}.front"] = {"kind": "front", "x": 0.0, "z": zb, "level": lvl}
         # corridor room and lamps
-        corridor = self.add_room(f"{lvl}.corridor", lvl, [(0.05, Lc, -cw, cw)], ambient=0.08)
+        # room rectangles meet at wall centre lines, so a point on a door reveal is in a room
+        corridor = self.add_room(f"{lvl}.corridor", lvl, [(0.0, Lc, -cw, cw)], ambient=0.08)
         for k in range(n):
             x0 = k * MODULE
             self.add_lamp(b, (x0 + 1.5, 0.0, zc - 0.04), 4300, 1.6, corridor, f"{lvl}.corridor")
@@ -333,8 +334,8 @@ class Vessel:
         number = deck_no * 100 + 2 * k + (1 if s < 0 else 2)
         cid = f"{lvl}.{number}"
         x1 = x0 + MODULE
-        ylo, yhi = sorted((s * (cw + 0.05), s * CABIN_OUTER))
-        room = self.add_room(f"{cid}", lvl, [(x0 + 0.05, x1 - 0.05, ylo, yhi)], ambient=0.07)
+        ylo, yhi = sorted((s * cw, s * CABIN_OUTER))
+        room = self.add_room(f"{cid}", lvl, [(x0, x1, ylo, yhi)], ambient=0.07)
         self.add_lamp(b, (x0 + 1.5, s * 2.6, zc - 0.04), 3400, 1.1, room, f"{lvl}.cabin.{number}",
                       fixture=(0.4, 0.4))
         if k > 0:    # the front wall closes the first cabin; the last one gets its own end wall

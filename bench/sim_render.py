@@ -1,0 +1,84 @@
+"""Benchmark: synthetic-vessel panoramas per second at 2048x1024 and 1024x512, ray casting
+alone (embreex first hit, via trimesh's RayMeshIntersector.intersects_first and via the
+renderer's own embreex call) and full shading + camera model, measured side by side in one run
+on one process.
+
+    python bench/sim_render.py [--json PATH] [--repeats N]
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", help="write results here")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+
+    import trimesh
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    from proteus_edge.report import write_json
+    from proteus_edge.sim import camera, presets
+    from proteus_edge.sim.render import RenderScene, render_pano, world_dirs
+    from proteus_edge.sim.runs import make_runs
+    from proteus_edge.sim.vessel import Vessel, VesselParams
+
+    cfg = presets.get("demo")
+    v = Vessel(7, VesselParams(**cfg["vessel"]))
+    runs = make_runs(v, cfg, 7)
+    survey = runs[0]
+    scene = RenderScene(v, v.geometry(survey.doors, survey.carts))
+    light = survey.lighting(v)
+    g = scene.geometry
+    tm = trimesh.Trimesh(g.vertices, g.faces, process=False)
+    tri = RayMeshIntersector(tm)
+    # poses spread over the survey: engine room, corridors, cabins, stairs, open deck
+    poses = survey.poses[:: max(1, len(survey.poses) // 6)][:6]
+    results = {"triangles": int(len(g.faces)), "poses": len(poses), "repeats": args.repeats,
+               "sizes": {}}
+    for w, h in ((2048, 1024), (1024, 512)):
+        t_tri, t_cast, t_full = [], [], []
+        for _ in range(args.repeats):
+            for p in poses:
+                d = world_dirs(w, h, p.heading_deg)
+                o = np.broadcast_to(np.array([p.x, p.y, p.z_cam], np.float32), d.shape)
+                t0 = time.perf_counter()
+                tri.intersects_first(o, d)
+                t_tri.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                scene.cast(o, d)
+                t_cast.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                hdr = render_pano(scene, (p.x, p.y, p.z_cam), p.heading_deg, w, h, light)
+                img = camera.expose(hdr, survey.sensor, np.random.default_rng(0), p.yaw_rate_dps, p.speed)
+                camera.jpeg(img, survey.sensor.jpeg_quality)
+                t_full.append(time.perf_counter() - t0)
+        med = {k: statistics.median(v) for k, v in
+               (("trimesh_intersects_first", t_tri), ("embreex_cast", t_cast), ("full_render", t_full))}
+        results["sizes"][f"{w}x{h}"] = {
+            "seconds_per_pano": {k: round(x, 4) for k, x in med.items()},
+            "panos_per_second": {k: round(1.0 / x, 3) for k, x in med.items()},
+            "shading_share_of_full": round(1 - med["embreex_cast"] / med["full_render"], 3),
+        }
+    a, b = results["sizes"]["2048x1024"], results["sizes"]["1024x512"]
+    results["ratio_2048_over_1024_full"] = round(
+        a["seconds_per_pano"]["full_render"] / b["seconds_per_pano"]["full_render"], 2)
+    for size, r in results["sizes"].items():
+        pps = r["panos_per_second"]
+        print(f"{size}: ray cast {pps['embreex_cast']:.2f}/s (trimesh intersects_first "
+              f"{pps['trimesh_intersects_first']:.2f}/s), full shading + camera {pps['full_render']:.2f}/s "
+              f"per process")
+    print(f"full render 2048x1024 / 1024x512 time ratio: {results['ratio_2048_over_1024_full']}")
+    write_json(args.json, results)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -27,6 +27,14 @@ def draw_deck(vessel, runs, level: str) -> np.ndarray:
     def px(x, y):
         return int(round((x - g.x0) * scale)), int(round(rooms.shape[0] - 1 - (y - g.y0) * scale))
 
+    from proteus_edge.sim.vessel import HULL_HALF
+    # hull outline on every deck; the open-deck areas of L2 (front deck) and L3 (bridge wing)
+    open_x = {"L2": -vessel.Lo, "L3": -2.5}.get(level)
+    if open_x is not None:
+        cv2.rectangle(img, px(open_x, HULL_HALF), px(0.0, -HULL_HALF), (225, 240, 215), -1)
+        cv2.putText(img, "open deck", px(open_x + 0.3, HULL_HALF - 1.0), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.5, (60, 120, 60), 1, cv2.LINE_AA)
+    cv2.rectangle(img, px(-vessel.Lo, HULL_HALF), px(vessel.X1 + 0.5, -HULL_HALF), (90, 60, 30), 2)
     for i, run in enumerate(runs):
         pts = [px(p.x, p.y) for p in run.poses if p.deck == level]
         if len(pts) > 1:

@@ -238,17 +238,13 @@ class Vessel:
     def _hull_and_slabs(self, b: MeshBuilder) -> None:
         X1, Lc, Lo = self.X1, self.Lc, self.Lo
         hull = self.m("hull")
-        # solid below the L1 floor (the engine hall and the stair shaft are cut out / inside),
-        # hull plating above it up to the weather deck
-        zt = 4.7
-        b.box((-Lo, -HULL_HALF, -3.0), (Lc, HULL_HALF, zt), hull)
-        b.box((Lc, -HULL_HALF, -3.0), (X1 + 0.5, -SHAFT_HALF - 0.1, zt), hull)
-        b.box((Lc, SHAFT_HALF + 0.1, -3.0), (X1 + 0.5, HULL_HALF, zt), hull)
-        b.box((X1, -SHAFT_HALF - 0.1, -3.0), (X1 + 0.5, SHAFT_HALF + 0.1, zt), hull)
+        # the hull: a bottom under everything and plating up to the weather deck. No solid
+        # blocks: their faces would cut through the engine hall and the stair shaft.
+        b.box((-Lo, -HULL_HALF, -3.0), (X1 + 0.5, HULL_HALF, -0.2), hull)
         for s in (-1, 1):
-            b.box((-Lo, s * (HULL_HALF - 0.1), zt), (X1 + 0.5, s * HULL_HALF, 7.75), hull)
-        b.box((-Lo, -HULL_HALF, zt), (-Lo + 0.1, HULL_HALF, 7.75), hull)
-        b.box((X1 + 0.4, -HULL_HALF, zt), (X1 + 0.5, HULL_HALF, 7.75), hull)
+            b.box((-Lo, s * (HULL_HALF - 0.1), -0.2), (X1 + 0.5, s * HULL_HALF, 7.75), hull)
+        b.box((-Lo, -HULL_HALF, -0.2), (-Lo + 0.1, HULL_HALF, 7.75), hull)
+        b.box((X1 + 0.4, -HULL_HALF, -0.2), (X1 + 0.5, HULL_HALF, 7.75), hull)
         # L2 level: the weather deck over the hull, with a hole for the stairwell shaft
         z0, z1 = 7.75, 8.0
         deck = self.m("deck_paint")
@@ -277,7 +273,7 @@ class Vessel:
         cw = CORRIDOR_HALF
         # floor (L1's floor slab sits over the engine hall ceiling; L2/L3 floors are the slabs)
         if lvl == "L1":
-            b.box((0, -HOUSE_HALF, zb - 0.2), (Lc, HOUSE_HALF, zb), self.m("corr_floor"))
+            b.box((-0.1, -HOUSE_HALF, zb - 0.2), (Lc, HOUSE_HALF, zb), self.m("corr_floor"))
             b.box((Lc, -HOUSE_HALF, zb - 0.2), (self.X1, -SHAFT_HALF, zb), self.m("corr_floor"))
             b.box((Lc, SHAFT_HALF, zb - 0.2), (self.X1, HOUSE_HALF, zb), self.m("corr_floor"))
         else:
@@ -663,23 +659,23 @@ class Vessel:
         door = self.m("door")
         if d["kind"] == "front":
             if state == "closed":
-                b.box((-0.09, -0.45, zb + 0.01), (-0.02, 0.45, zb + 2.04), self.m("house_white"))
+                b.box((-0.09, -0.45, zb + 0.01), (-0.02, 0.45, zb + 2.06), self.m("house_white"))
             else:
-                b.box((-0.95, 0.45, zb + 0.01), (-0.1, 0.52, zb + 2.04), self.m("house_white"))
+                b.box((-0.95, 0.45, zb + 0.01), (-0.1, 0.52, zb + 2.06), self.m("house_white"))
             return b.build()
         s, d0, d1 = d["s"], d["d0"], d["d1"]
         cw = CORRIDOR_HALF
         plate = self.atlas.add(f"plate_{d['number']}", lambda: tx.room_plate(str(d["number"])))
         if state == "closed":
             y0, y1 = sorted((s * (cw - 0.03), s * (cw + 0.02)))
-            b.box((d0, y0, zb + 0.01), (d1, y1, zb + 2.04), door)
+            b.box((d0, y0, zb + 0.005), (d1, y1, zb + 2.06), door)
             yh = s * (cw - 0.03) - s * 0.05
             b.box((d1 - 0.2, min(yh, yh + s * 0.03), zb + 0.99), (d1 - 0.06, max(yh, yh + s * 0.03), zb + 1.03),
                   self.m("chrome"))
             b.decal(((d0 + d1) / 2, s * (cw - 0.03), zb + 1.6), (0, -s, 0), 0.2, 0.1, plate, self.m("decal"))
         else:   # swung into the cabin, hinged at d0
             ys, ye = s * cw, s * (cw + 0.8)
-            b.box((d0, min(ys, ye), zb + 0.01), (d0 + 0.05, max(ys, ye), zb + 2.04), door)
+            b.box((d0, min(ys, ye), zb + 0.01), (d0 + 0.05, max(ys, ye), zb + 2.06), door)
             b.decal((d0 + 0.05, s * (cw + 0.4), zb + 1.6), (1, 0, 0), 0.2, 0.1, plate, self.m("decal"))
         return b.build()
 

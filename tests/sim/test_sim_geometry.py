@@ -82,3 +82,22 @@ def test_stored_panorama_is_reproduced_from_its_labels(tiny_sim, tmp_path):
 
     assert np.abs(rerender(heading) - stored).mean() < 3.0
     assert np.abs(rerender(heading + 25.0) - stored).mean() > 8.0
+
+
+def test_indoor_views_are_closed_and_see_no_hull_from_inside(scene):
+    """From every indoor pose of the survey route no ray escapes to the sky and none hits the
+    outer hull (which would mean a wall or a solid block's face inside a room)."""
+    from proteus_edge.sim.render import world_dirs
+
+    v, _, _ = scene
+    sc = RenderScene(v, v.geometry({"L2.front": "closed", "L3.front": "closed"}))   # seal the house
+    cfg = presets.get("tiny")
+    survey = make_runs(v, cfg, TINY_SEED)[0]
+    hull = v.materials["hull"]
+    indoor = [p for p in survey.poses[::10] if p.x > 0.5 and abs(p.y) < 4.3]
+    assert len(indoor) > 30
+    for p in indoor:
+        d = world_dirs(128, 64, p.heading_deg)
+        _, prim = sc.cast(np.broadcast_to(np.array([p.x, p.y, p.z_cam], np.float32), d.shape), d)
+        assert (prim >= 0).all(), (p.deck, p.x, p.y, p.z_cam)
+        assert not (sc.face_material[prim] == hull).any(), (p.deck, p.x, p.y, p.z_cam)

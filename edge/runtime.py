@@ -116,6 +116,7 @@ class Runtime:
         self.wall_s = 0.0
         self.paused = False
         self.on_frame = None          # callback(estimate) after each processed frame (progress)
+        self.notifier = None          # edge.sdnotify.Notifier: systemd watchdog pinged per loop
 
     # ------------------------------------------------------------------ outputs
     def link_changed(self, event: dict) -> None:
@@ -216,6 +217,8 @@ class Runtime:
                 tick = now                       # when the loop became ready for a frame
                 item = capture.take(timeout=0.2)
                 now = clock()
+                if self.notifier is not None:   # the loop is alive (at least every 0.2 s)
+                    self.notifier.watchdog()
                 if self.log is not None:
                     self.log.tick()
                 if now - last_diag >= DIAGNOSTICS_PERIOD_S:
@@ -436,11 +439,16 @@ def run_from_args(args) -> int:
         def stop(signum, _frame):
             runtime.stop_event.set()
 
+        from proteus_edge.edge.sdnotify import Notifier
+
+        runtime.notifier = Notifier()     # a no-op unless systemd set NOTIFY_SOCKET
         old = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
+            runtime.notifier.ready(f"bundle {bundle.id} loaded, source {args.source}")
             with _progress(source) as advance:
                 runtime.on_frame = advance
                 runtime.run()
+            runtime.notifier.stopping()
         finally:
             for sig, handler in old.items():
                 signal.signal(sig, handler)

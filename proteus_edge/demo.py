@@ -26,7 +26,8 @@ PRESETS = {
     "demo": {"seed": 7, "sim": [], "train": [], "export": [], "run_speed": "1"},
     # A few minutes end to end, for the slow end-to-end test.
     "tiny": {"seed": 0, "sim": [],
-             "train": ["--s1-epochs", "1", "--s1-anchors", "200", "--epochs", "4"],
+             "train": ["--input-size", "128", "--s1-epochs", "1", "--s1-anchors", "200",
+                       "--epochs", "4"],
              "export": ["--calib-images", "64"], "run_speed": "4"},
 }
 PROTOCOLS = ("xhz", "closed-loop", "separate-run")

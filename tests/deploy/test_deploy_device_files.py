@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from proteus_edge.deploy.retention import RetentionPolicy, enforce
-from proteus_edge.deploy.sdnotify import Notifier
+from proteus_edge.edge.sdnotify import Notifier
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 
@@ -56,11 +56,11 @@ def test_notifier_sends_ready_and_rate_limited_watchdog(tmp_path, monkeypatch):
     monkeypatch.setenv("NOTIFY_SOCKET", str(path))
     monkeypatch.setenv("WATCHDOG_USEC", str(10_000_000))
     n = Notifier()
-    assert n.enabled and n.watchdog_interval_s == 5.0
+    assert n.enabled and n.watchdog_interval_s == 2.5
     assert n.ready("bundle loaded")
     assert server.recv(256) == b"READY=1\nSTATUS=bundle loaded"
     assert n.watchdog() and server.recv(64) == b"WATCHDOG=1"
-    assert not n.watchdog()                      # within half the period: not sent again
+    assert not n.watchdog()                      # within a quarter period: not sent again
     monkeypatch.delenv("NOTIFY_SOCKET")
     assert not Notifier().enabled and not Notifier().ready()
 

@@ -17,8 +17,9 @@ class Notifier:
         if self.address:
             self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
         usec = os.environ.get("WATCHDOG_USEC")
-        # Ping at half the watchdog period, as sd_watchdog_enabled(3) recommends.
-        self.watchdog_interval_s = int(usec) / 2e6 if usec and usec.isdigit() else None
+        # Ping every quarter period: sd_watchdog_enabled(3) asks for at least every half, and
+        # the loop only comes round every 0.2 s, so a quarter keeps pings well inside it.
+        self.watchdog_interval_s = int(usec) / 4e6 if usec and usec.isdigit() else None
         self._last_ping = 0.0
 
     @property

@@ -19,8 +19,8 @@ class SensorSettings:
     exposure_bias: float = 1.0       # multiplies the metered exposure
     max_gain: float = 8.0            # auto-exposure limit (dark scenes stay dark and noisy)
     exposure_time_s: float = 1 / 120
-    read_noise: float = 0.004        # linear units at gain 1
-    shot_noise: float = 0.0008
+    read_noise: float = 0.002        # linear units at gain 1
+    shot_noise: float = 0.0004
     wb_error: tuple = (1.0, 1.0, 1.0)   # residual white-balance error of the camera
     wb_strength: float = 0.6         # how much of a colour cast auto-WB removes
     seam_gain: float = 1.03          # brightness mismatch of the rear lens

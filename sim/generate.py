@@ -118,8 +118,8 @@ def _render_task(task: tuple) -> tuple:
 
 # ---------------------------------------------------------------------- main side
 def _done_marker(cfg: dict, seed: int) -> dict:
-    return {"preset": cfg["name"], "seed": seed, "survey_size": list(cfg["survey_size"]),
-            "replay_size": list(cfg["replay_size"]), "crop_size": cfg["crop_size"],
+    return {"preset": cfg["name"], "seed": seed,
+            "config": json.loads(json.dumps(cfg, sort_keys=True, default=list)),
             "generator_version": generator_version()}
 
 
@@ -133,7 +133,10 @@ def _clean(out: Path) -> None:
 
 
 def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None = None,
-         workers: int = 2, show_progress: bool = True, json_path: str | Path | None = None) -> dict:
+         workers: int = 2, show_progress: bool = True, json_path: str | Path | None = None,
+         overrides: dict | None = None) -> dict:
+    """Generate (or find complete) the output of `preset`; `overrides` replaces preset keys
+    (experiments; recorded in the DONE marker like everything else)."""
     from proteus_edge.report import progress, write_json
     from proteus_edge.sim import difficulty, floorplan, presets
     from proteus_edge.sim.runs import make_runs
@@ -141,6 +144,7 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
     from proteus_edge.sim.writer import McapRunWriter, XHZRunWriter
 
     cfg = presets.get(preset)
+    cfg.update(overrides or {})
     if size is not None:
         cfg["survey_size"] = tuple(size)
     out = Path(out)
@@ -175,7 +179,8 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
         "heading_convention": "heading_deg: the panorama's forward direction (centre column) in the "
                               "ship frame, degrees counter-clockwise from ship +X about +Z",
         "coordinates": "x, y metres in the ship frame with the deck Y offset applied; cam_z = camera "
-                       "height above its deck floor",
+                       "height above the walker's feet (deck floor or stair step); frames on the "
+                       "stairs are filed under the deck being walked to",
         "open_deck": "open-deck segments are filed under the deck they are attached to: the L2 front "
                      "deck under scene 008, the L3 bridge-wing walkway under scene 018",
         "vessel": vessel.summary(),
@@ -259,10 +264,9 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
 
 def label_fields(run, p) -> dict:
     """The labels.csv row (and MCAP ground truth) of pose `p` of `run`: ship-frame x, y with the
-    deck offset applied, capture time in ms, camera height above the deck floor."""
-    from proteus_edge.sim.vessel import LEVEL_Z
-
+    deck offset applied, capture time in ms, camera height above the walker's feet (the deck
+    floor, or the stair step on the stairs)."""
     x, y = XHZ_DECKS.to_ship(p.deck, p.x, p.y)
     return {"scene_id": p.scene, "frame": p.frame, "x": x, "y": y,
             "timestamp_ms": run.start_ms + int(round(p.t_s * 1000)), "deck": p.deck,
-            "heading_deg": p.heading_deg, "cam_z": p.z_cam - LEVEL_Z[p.deck], "run": run.name}
+            "heading_deg": p.heading_deg, "cam_z": p.z_cam - p.z_foot, "run": run.name}

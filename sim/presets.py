@@ -25,15 +25,15 @@ PRESETS: dict[str, dict] = {
         "inspect_scale": 0.5,       # fraction of the full inspection routes walked
     },
     "demo": {
-        "vessel": {"modules": 5, "engine_length": 16.0, "open_deck_length": 7.0},
+        "vessel": {"modules": 5, "engine_length": 24.0, "open_deck_length": 7.0},
         "survey_size": (1024, 512),
         "replay_size": (2048, 1024),
         "crop_size": 320,
         "frame_stride": 1,
         "survey_cabins": 1,
-        "survey_cabin_decks": ["L1", "L3"],
+        "survey_cabin_decks": ["L1"],
         "survey_passes": 1,
-        "engine_laps": 2,
+        "engine_laps": 1,
         "inspections": ["inspect_01", "inspect_02"],
         "inspect_scale": 0.2,
     },

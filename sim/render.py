@@ -156,7 +156,7 @@ class RenderScene:
             on = light.lamp_on[lamp[em]]
             col = self.lamp_col[lamp[em]] / np.maximum(self.lamp_col[lamp[em]].max(1, keepdims=True), 1e-6)
             tint = np.asarray(light.lamp_tint, np.float32) * np.float32(6.0 * light.lamp_gain)
-            rad[em] = alb[em] * 0.05 + col * tint * on[:, None]
+            rad[em] += col * tint * on[:, None]          # an off lamp is a lit diffuser
         return rad
 
     LAMP_RANGE = 7.0      # metres; lamps are faded out to zero at this distance
@@ -226,7 +226,7 @@ def sun_colour(light: Lighting) -> np.ndarray:
 def sky_ambient(light: Lighting) -> np.ndarray:
     if light.daylight:
         return np.array([0.55, 0.62, 0.75], np.float32) * light.sky_power
-    return np.array([0.004, 0.005, 0.009], np.float32) * light.sky_power
+    return np.array([0.012, 0.014, 0.022], np.float32) * light.sky_power      # moonlit
 
 
 def _sky(d: np.ndarray, light: Lighting) -> np.ndarray:
@@ -235,8 +235,8 @@ def _sky(d: np.ndarray, light: Lighting) -> np.ndarray:
         zen = np.array([0.16, 0.33, 0.80], np.float32)
         hor = np.array([0.72, 0.80, 0.90], np.float32)
     else:
-        zen = np.array([0.0012, 0.0016, 0.0045], np.float32)
-        hor = np.array([0.006, 0.007, 0.012], np.float32)
+        zen = np.array([0.002, 0.0028, 0.007], np.float32)
+        hor = np.array([0.009, 0.010, 0.016], np.float32)
     tt = np.sqrt(dz)[:, None]
     col = (hor * (1 - tt) + zen * tt) * light.sky_power
     up = dz > 0.03

@@ -32,6 +32,7 @@ class Waypoint:
     speed: float = 1.0       # speed factor (doors, cabins, stairs are slower)
     stop: float = 0.0        # seconds to stand here looking around
     tag: str | None = None   # L0 scene of the segment that starts here
+    deck: str | None = None  # deck to file frames under (stairs: the deck being walked to)
 
 
 @dataclass
@@ -73,8 +74,11 @@ class Planner:
                (self.v.Lc + 0.7, 0.0, zt)]
         if not up:
             pts = pts[::-1]
-        for p in pts:
-            self.add(*p, lat=0.0, speed=0.55)
+        # frames on the flights are filed under the deck the walker is heading to, so each
+        # deck's chronological sequence ends on that deck (its test split is a revisit)
+        dest = self.v.deck_of_height(pts[-1][2])
+        for i, p in enumerate(pts):
+            self.add(*p, lat=0.0, speed=0.55, deck=dest if i > 0 else None)
 
     def landing_to_corridor(self, lvl: str) -> None:
         self.add(self.v.Lc - 0.4, 0.0, LEVEL_Z[lvl], lat=0.2, speed=0.8)
@@ -232,7 +236,7 @@ def walk(vessel: Vessel, wps: list[Waypoint], style: WalkStyle, rng: np.random.G
     # densify the polyline (5 cm) carrying the per-waypoint attributes
     P = np.array([[w.x, w.y, w.z] for w in wps])
     attrs = np.array([[w.lat, w.speed] for w in wps])
-    dense, dattr, stop_at, tags = [P[0]], [attrs[0]], {}, [wps[0].tag]
+    dense, dattr, stop_at, tags, dhint = [P[0]], [attrs[0]], {}, [wps[0].tag], [wps[0].deck]
     for i in range(len(wps) - 1):
         L = float(np.linalg.norm(P[i + 1] - P[i]))
         n = max(1, int(math.ceil(L / step)))
@@ -241,6 +245,7 @@ def walk(vessel: Vessel, wps: list[Waypoint], style: WalkStyle, rng: np.random.G
             dense.append(P[i] + (P[i + 1] - P[i]) * f)
             dattr.append(attrs[i] + (attrs[i + 1] - attrs[i]) * f)
             tags.append(wps[i + 1].tag if j == n else wps[i].tag if wps[i].tag else wps[i + 1].tag)
+            dhint.append(wps[i + 1].deck)
         if wps[i + 1].stop > 0:
             stop_at[len(dense) - 1] = wps[i + 1].stop
     dense, dattr = np.array(dense), np.array(dattr)
@@ -311,7 +316,7 @@ def walk(vessel: Vessel, wps: list[Waypoint], style: WalkStyle, rng: np.random.G
             h = math.degrees(heading + drift + look)
             yaw_rate = 0.0 if prev_heading is None else (h - prev_heading) / FRAME_DT
             prev_heading = h
-            deck = vessel.deck_of_height(z_foot)
+            deck = dhint[i] or vessel.deck_of_height(z_foot)
             frames.append(Pose(frame, t0_s + next_frame_t, float(xy[0]), float(xy[1]),
                                z_foot + style.cam_height + bob, z_foot, (h + 180.0) % 360.0 - 180.0,
                                v, yaw_rate, deck, tags[i] or ""))

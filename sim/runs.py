@@ -96,7 +96,7 @@ def inspection_steps(name: str, vessel: Vessel, scale: float) -> list:
     Lc, m = vessel.Lc, vessel.params.modules
     k_mid = max(0, int(m * 0.6))
     if name == "inspect_01":     # afternoon: L1 corridor -> stairs -> L2 corridor (-> open deck)
-        steps = [("at", "L1", Lc * (1 - 0.6 * scale))]
+        steps = [("at", "L1", Lc * (1 - 0.6 * scale) if scale >= 0.5 else Lc * 0.75)]
         if scale >= 0.5:
             steps.append(("cabin", "L1", k_mid, 1))
         steps += [("landing", "L1"), ("stairs", "L1", True)]
@@ -151,23 +151,23 @@ def make_runs(vessel: Vessel, cfg: dict, seed: int) -> list[RunSpec]:
     runs.append(RunSpec(
         "survey", "survey", 0, EPOCH_MS, "09:30", tuple(cfg["survey_size"]), True,
         38.0, float(rng.uniform(-180, 180)), 1.0, (1.0, 1.0, 1.0), [],
-        SensorSettings(exposure_bias=1.0, max_gain=8.0, exposure_time_s=1 / 120, read_noise=0.003,
-                       shot_noise=0.0006, wb_error=(1.0, 1.0, 1.0), seam_gain=1.02, jpeg_quality=92),
+        SensorSettings(exposure_bias=1.0, max_gain=8.0, exposure_time_s=1 / 120, read_noise=0.0015,
+                       shot_noise=0.0003, wb_error=(1.0, 1.0, 1.0), seam_gain=1.02, jpeg_quality=92),
         WalkStyle(cam_height=1.70, offset=0.0, speed=1.3, drift_deg=12.0),
         open_survey, [{"level": "L1", "x": Lc * 0.35 + 0.5, "s": -1},
                       {"level": "L2", "x": Lc * 0.7 + 0.5, "s": 1, "kind": "laundry"}], steps))
     presets = {
         "inspect_01": dict(tod="15:10", hours=5.67, day=True, el=14.0, gain=0.85, tint=(1.08, 1.0, 0.88),
                            p_off=0.15, sections=2,
-                           sensor=SensorSettings(0.85, 8.0, 1 / 60, 0.006, 0.001, (1.04, 1.0, 0.94), 0.6, 0.96, 0.15, 82),
+                           sensor=SensorSettings(0.85, 8.0, 1 / 60, 0.0025, 0.0005, (1.04, 1.0, 0.94), 0.6, 0.96, 0.15, 82),
                            style=WalkStyle(1.62, 0.25, 1.0, 18.0, 0.03)),
         "inspect_02": dict(tod="22:40", hours=13.17, day=False, el=-20.0, gain=0.75, tint=(0.92, 0.98, 1.1),
                            p_off=0.25, sections=3,
-                           sensor=SensorSettings(1.1, 5.0, 1 / 30, 0.008, 0.0015, (0.96, 1.0, 1.06), 0.5, 1.04, 0.2, 75),
+                           sensor=SensorSettings(1.1, 5.0, 1 / 30, 0.003, 0.0006, (0.96, 1.0, 1.06), 0.5, 1.04, 0.2, 75),
                            style=WalkStyle(1.78, -0.22, 1.2, 16.0, 0.022)),
         "inspect_03": dict(tod="18:50", hours=9.33, day=True, el=4.0, gain=0.95, tint=(1.0, 0.97, 0.95),
                            p_off=0.1, sections=1,
-                           sensor=SensorSettings(0.95, 8.0, 1 / 90, 0.005, 0.0008, (1.02, 1.0, 0.97), 0.6, 0.98, 0.15, 85),
+                           sensor=SensorSettings(0.95, 8.0, 1 / 90, 0.002, 0.0004, (1.02, 1.0, 0.97), 0.6, 0.98, 0.15, 85),
                            style=WalkStyle(1.66, 0.15, 0.95, 20.0, 0.028)),
     }
     for i, name in enumerate(cfg["inspections"], start=1):

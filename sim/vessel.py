@@ -440,7 +440,7 @@ class Vessel:
             # inner handrails and the post between the flights
             b.cylinder((xs, 0.14, zb + 0.95), (xs + run, 0.14, zmid + 0.95), 0.025, rail, 8)
             b.cylinder((xs, -0.14, zmid + r * risers + 0.95), (xs + run, -0.14, zmid + 0.95), 0.025, rail, 8)
-            b.box((xs - 0.04, -0.1, zb - 0.1), (xs + 0.04, 0.1, zmid + r * risers + 1.0), rail)
+            b.cylinder((xs, 0.0, zb - 0.1), (xs, 0.0, zmid + r * risers + 1.0), 0.035, rail, 10)
             self.anchors[f"stairs.{lvl}"] = {"xs": xs, "run": run, "zb": zb, "zmid": zmid,
                                             "ztop": zb + 2 * risers * r}
 
@@ -637,6 +637,11 @@ class Vessel:
         b.cylinder((-Lo + 3.2, -4.6, z2), (-Lo + 3.2, -4.6, z2 + 0.25), 0.45, self.m("rope"), 16)
         self.sign(b, "lifebuoy", lambda: tx.label_sign("LIFEBUOY", (240, 120, 20), (250, 250, 250), 128),
                   (-Lo + 0.02, 1.0, z2 + 1.25), (1, 0, 0), 0.45, 0.17)
+        # deck light poles at the forward railing (lit at night)
+        for s in (-1, 1):
+            px_, py_ = -Lo + 0.35, s * (HULL_HALF - 0.5)
+            b.cylinder((px_, py_, z2), (px_, py_, z2 + 2.6), 0.05, self.m("rail_white"), 8)
+            self.add_lamp(b, (px_, py_ - s * 0.15, z2 + 2.55), 3800, 2.2, outdoor, "L2.flood", fixture=(0.25, 0.25))
         self.anchors["open_L2"] = {"hatch_x": hx, "x_front": -Lo}
         # L3 bridge-wing walkway
         z3 = LEVEL_Z["L3"]

@@ -69,7 +69,9 @@ def test_stored_panorama_is_reproduced_from_its_labels(tiny_sim, tmp_path):
                   "lighting": r.lighting(v)} for r in runs]
     generate._worker_init(TINY_SEED, cfg["vessel"], run_dicts, cfg["crop_size"], tuple(cfg["survey_size"]))
     with open(out / "survey" / "008" / "labels.csv", newline="") as fh:
-        row = list(csv.DictReader(fh))[3]
+        rows = list(csv.DictReader(fh))
+    # a frame on the flat deck (the first ones are on the stairs up from L1)
+    row = rows[len(rows) // 2]
     deck = XHZ_DECKS.by_name(row["deck"])
     x, y = XHZ_DECKS.to_local(deck.name, float(row["x"]), float(row["y"]))
     z = float(row["cam_z"]) + LEVEL_Z[deck.name]

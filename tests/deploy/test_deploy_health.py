@@ -1,0 +1,57 @@
+"""Flashing with the real health check: `proteus-edge selftest` on a bundle that localizes its
+recorded frames (ONNX Runtime, the edge Localizer), and an automatic rollback when it fails."""
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "edge"))
+from edge_testkit import build_bundle, crop_for_map, pano_image, truth_xy  # noqa: E402
+
+from proteus_edge.deploy.flash import FlashRolledBack, Layout, flash  # noqa: E402
+from proteus_edge.deploy.selftest import selftest  # noqa: E402
+from proteus_edge.export.bundle import write_manifest  # noqa: E402
+
+N = 8
+
+
+def real_bundle(out: Path, budget_ms: float) -> Path:
+    """The edge test bundle plus three recorded frames for selftest and a latency budget."""
+    panos = [pano_image(i) for i in range(N)]
+    build_bundle(out, panos, [truth_xy(i) for i in range(N)], ["L2"] * N)
+    (out / "selftest").mkdir()
+    frames = []
+    for k, i in enumerate((3, 4, 5)):
+        cv2.imwrite(str(out / f"selftest/{k:03d}.jpg"), crop_for_map(panos[i], 0),
+                    [cv2.IMWRITE_JPEG_QUALITY, 95])
+        x, y = truth_xy(i)
+        frames.append({"image": f"selftest/{k:03d}.jpg", "x": x, "y": y, "deck": "L2",
+                       "azimuth_deg": 0.0, "t_ms": 1000 + 200 * k})
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest.pop("files")
+    manifest.update(selftest=frames, latency_budget_ms=budget_ms)
+    write_manifest(out, manifest)
+    return out
+
+
+def test_selftest_localizes_the_recorded_frames(tmp_path):
+    report = selftest(real_bundle(tmp_path / "b", budget_ms=1000.0), repeat=9)
+    assert report["healthy"], report["problems"]
+    assert report["status"] == "ok" and report["deck"] == "L2"
+    assert report["error_m"] < 5.0 and report["timed_frames"] == 9
+
+
+def test_flash_rolls_back_when_selftest_fails(tmp_path):
+    root = tmp_path / "robot"
+    good = flash(real_bundle(tmp_path / "good", budget_ms=1000.0), root)
+    assert good["health_check"]["ok"] and "selftest OK" in good["health_check"]["message"]
+    # A budget no machine meets: the real selftest fails on latency after the switch.
+    with pytest.raises(FlashRolledBack, match=r"localize p99 .* over the 0 ms budget") as err:
+        flash(real_bundle(tmp_path / "slow", budget_ms=0.001), root)
+    assert err.value.report["rolled_back"]
+    layout = Layout(root)
+    assert layout.current_release() == good["release"]
+    assert [p.name for p in layout.releases.iterdir()] == [good["release"]]
+    assert layout.history() == [good["release"]]

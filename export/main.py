@@ -43,29 +43,10 @@ def _versions() -> dict:
 
 
 def _xhz_scores(table, desc, feats, runner) -> dict:
-    """The paper's test protocol on precomputed arrays (queries yaw 0 of test; database the other
-    yaws of test plus train and val; history = the two previous frames, true positions)."""
-    from proteus_edge.model import metrics
-    from proteus_edge.model.train_stage2 import history_rows
+    """The paper's test protocol, scored by model/evaluate.py's code on these arrays."""
+    from proteus_edge.model.evaluate import score, survey_queries
 
-    q = np.flatnonzero((table.split == "test") & (table.yaw == 0))
-    db = np.flatnonzero(((table.split == "test") & (table.yaw != 0)) | (table.split != "test"))
-    top, _ = metrics.retrieve(desc[q], desc[db], k=5)
-    hit1 = metrics.recall_at(table.xy[q], table.xy[db], top, 1)
-    hit5 = metrics.recall_at(table.xy[q], table.xy[db], top, 5)
-    t1 = db[top[:, 0]]
-    stage1 = table.xy[t1]
-    p1, p2, _ = history_rows(table)
-    h1, h2 = p1[q], p2[q]
-    ok = (h1 >= 0) & (h2 >= 0)
-    est = stage1.copy()
-    fr = np.stack([feats[t1[ok]], feats[h1[ok]], feats[h2[ok]]], 1)
-    pr = np.stack([stage1[ok], table.xy[h1[ok]], table.xy[h2[ok]]], 1)
-    az = np.stack([table.yaw[q][ok], table.yaw[t1[ok]], table.yaw[h1[ok]], table.yaw[h2[ok]]], 1)
-    est[ok] = runner(feats[q][ok], fr, pr, az)[0]
-    errs = {"stage1": np.linalg.norm(stage1 - table.xy[q], axis=1),
-            "stage2": np.linalg.norm(est - table.xy[q], axis=1)}
-    return metrics.summarize(table.deck[q], hit1, hit5, errs)
+    return score("xhz", table, feats, runner, survey_queries(table, desc, feats))[0]
 
 
 def _change(a: dict, b: dict) -> dict:

@@ -98,36 +98,66 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
            "aggregator": s1["aggregator"], "mode": s1["mode"], "ablate": runner.cfg.get("ablate")}
 
     if protocol in ("xhz", "closed-loop"):
-        q = np.flatnonzero((table.split == split) & (table.yaw == 0))
-        if split == "test":   # the paper's test database: other yaws of test + train + val
-            db = np.flatnonzero((table.yaw != 0) | (table.split != "test"))
-        else:                 # the val database for confidence fitting: train + other yaws of val
-            db = np.flatnonzero((table.split == "train") | ((table.split == split) & (table.yaw != 0)))
-        q_xy, q_feat, q_deck, q_yaw = table.xy[q], feats[q], table.deck[q], table.yaw[q]
-        q_desc, seq, order = desc[q], table.scene[q], table.index[q]
-        db_xy, db_feat, db_yaw, db_desc = table.xy[db], feats[db], table.yaw[db], desc[db]
+        queries = survey_queries(table, desc, feats, split)
     else:
         runs = run_roots(data)
         if not runs:
             raise UserError(f"{data}/runs/ holds no inspection run: separate-run needs one")
-        db = np.arange(len(table))
-        db_xy, db_feat, db_yaw, db_desc = table.xy, feats, table.yaw, desc
         parts = []
         for name, root in runs.items():
             rds = XHZDataset.load(root)
             rtable = crop_table(rds, yaws=(0,))
             rdesc, rfeat = survey_features(models_dir, rds, rtable, cache_dir)
             parts.append((name, rtable, rdesc, rfeat))
-        q_xy = np.concatenate([p[1].xy for p in parts])
-        q_feat = np.concatenate([p[3] for p in parts])
-        q_desc = np.concatenate([p[2] for p in parts])
-        q_deck = np.concatenate([p[1].deck for p in parts])
-        q_yaw = np.concatenate([p[1].yaw for p in parts])
-        seq = np.concatenate([np.char.add(f"{p[0]}/", p[1].scene.astype(str)) for p in parts])
-        order = np.concatenate([p[1].index for p in parts])
+        queries = {
+            "q": None, "db_xy": table.xy, "db_feat": feats, "db_yaw": table.yaw, "db_desc": desc,
+            "q_xy": np.concatenate([p[1].xy for p in parts]),
+            "q_feat": np.concatenate([p[3] for p in parts]),
+            "q_desc": np.concatenate([p[2] for p in parts]),
+            "q_deck": np.concatenate([p[1].deck for p in parts]),
+            "q_yaw": np.concatenate([p[1].yaw for p in parts]),
+            "seq": np.concatenate([np.char.add(f"{p[0]}/", p[1].scene.astype(str)) for p in parts]),
+            "order": np.concatenate([p[1].index for p in parts])}
         out["runs"] = list(runs)
+    summary, per = score(protocol, table, feats, runner, queries)
+    out |= summary
+    x = confidence.cues(per["sims"], per["stage1_xy"], per["hist"], per["est"], per["pinit"],
+                        per["wts"])
+    conf_model = confidence.load(models_dir)
+    if conf_model is not None:
+        conf = confidence.predict(conf_model, x)
+        ok2 = per["err"]["stage2"] <= conf_model["threshold_m"]
+        out["confidence"] = {"threshold_m": conf_model["threshold_m"],
+                             "mean_confidence": float(conf.mean()),
+                             "observed_rate": float(ok2.mean()),
+                             "reliability": metrics.reliability(conf, ok2)}
+    out["_per_query"] = {k: per[k] for k in ("deck", "seq", "order", "err", "sims", "hit1",
+                                             "coarse")} | {"cues": x}
+    return out
 
-    top, sims = metrics.retrieve(q_desc, db_desc, k=5)
+
+def survey_queries(table, desc, feats, split: str = "test") -> dict:
+    """Queries (yaw-0 crops of `split`) and database of the paper's protocol on the survey:
+    test: the other yaws of test + every crop of train/val; val: train + the other yaws of val."""
+    q = np.flatnonzero((table.split == split) & (table.yaw == 0))
+    if split == "test":
+        db = np.flatnonzero((table.yaw != 0) | (table.split != "test"))
+    else:
+        db = np.flatnonzero((table.split == "train") | ((table.split == split) & (table.yaw != 0)))
+    return {"q": q, "q_xy": table.xy[q], "q_feat": feats[q], "q_deck": table.deck[q],
+            "q_yaw": table.yaw[q], "q_desc": desc[q], "seq": table.scene[q],
+            "order": table.index[q], "db_xy": table.xy[db], "db_feat": feats[db],
+            "db_yaw": table.yaw[db], "db_desc": desc[db]}
+
+
+def score(protocol: str, table, feats, runner, Q: dict) -> tuple[dict, dict]:
+    """Retrieval, stage 2 and the baselines on precomputed arrays (torch models or the exported
+    ONNX ones alike): `runner(fq, fr, pr_m, az) -> (pos, p_init, weights)` in metres.
+    Returns the per-deck summary and the per-query arrays."""
+    q, q_xy, q_feat, q_deck, q_yaw = Q["q"], Q["q_xy"], Q["q_feat"], Q["q_deck"], Q["q_yaw"]
+    seq, order = Q["seq"], Q["order"]
+    db_xy, db_feat, db_yaw = Q["db_xy"], Q["db_feat"], Q["db_yaw"]
+    top, sims = metrics.retrieve(Q["q_desc"], Q["db_desc"], k=5)
     hit1 = metrics.recall_at(q_xy, db_xy, top, 1)
     hit5 = metrics.recall_at(q_xy, db_xy, top, 5)
     t1 = top[:, 0]
@@ -147,24 +177,16 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
         coarse = ~ok
     else:
         est, pinit, extrap, coarse, wts, hist = closed_loop(runner, q_feat, seq, order, stage1_xy,
-                                                 db_feat[t1], db_yaw[t1], q_yaw)
+                                                            db_feat[t1], db_yaw[t1], q_yaw)
     errs = _errors({"stage1": stage1_xy, "stage2": est, "extrap": extrap, "pinit": pinit}, q_xy)
-    out |= metrics.summarize(q_deck, hit1, hit5, errs)
-    out["n_coarse"] = int(coarse.sum())
+    summary = metrics.summarize(q_deck, hit1, hit5, errs)
+    summary["n_coarse"] = int(coarse.sum())
     if protocol != "xhz":
-        out["over_time"] = {k: metrics.quarter_errors(order, seq, errs[k]) for k in errs}
-    x = confidence.cues(sims, stage1_xy, hist, est, pinit, wts)
-    conf_model = confidence.load(models_dir)
-    if conf_model is not None:
-        conf = confidence.predict(conf_model, x)
-        ok2 = errs["stage2"] <= conf_model["threshold_m"]
-        out["confidence"] = {"threshold_m": conf_model["threshold_m"],
-                             "mean_confidence": float(conf.mean()),
-                             "observed_rate": float(ok2.mean()),
-                             "reliability": metrics.reliability(conf, ok2)}
-    out["_per_query"] = {"deck": q_deck, "seq": seq, "order": order, "err": errs,
-                         "sims": sims, "hit1": hit1, "cues": x, "coarse": coarse}
-    return out
+        summary["over_time"] = {k: metrics.quarter_errors(order, seq, errs[k]) for k in errs}
+    per = {"deck": q_deck, "seq": seq, "order": order, "err": errs, "sims": sims, "hit1": hit1,
+           "coarse": coarse, "stage1_xy": stage1_xy, "hist": hist, "est": est, "pinit": pinit,
+           "wts": wts}
+    return summary, per
 
 
 def evaluate_many(data, models_dirs: list, protocol: str, cache_dir=DEFAULT_CACHE) -> dict:

@@ -9,9 +9,10 @@ from proteus_edge.report import write_json
 
 
 def register(sub) -> None:
-    from proteus_edge.deploy import selftest
+    from proteus_edge.deploy import selftest, service
 
     selftest.register(sub)
+    service.register(sub)
     p = sub.add_parser("flash", help="install a bundle atomically, verified, with rollback",
                        description="Install BUNDLE into <root>/opt/proteus-edge/releases/<id>, "
                                    "verify it, switch `current` atomically, run the health "

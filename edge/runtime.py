@@ -389,7 +389,8 @@ class _progress:
         return False
 
 
-def run_from_args(args) -> int:
+def run_from_args(args, log_writer=None) -> int:
+    """`proteus-edge run`; `log_writer` replaces the --log file (the service's rotating log)."""
     from proteus_edge.edge.bundle import load_bundle
     from proteus_edge.edge.localizer import Localizer
     from proteus_edge.edge.sources import min_pano_width_for_crop, open_source, parse_speed
@@ -411,10 +412,10 @@ def run_from_args(args) -> int:
     source = open_source(args.source, speed=speed,
                          min_pano_width=min_pano_width_for_crop(spec.width, spec.hfov_deg))
 
-    log_writer = serial = mavlink = None
+    serial = mavlink = None
     runtime = None
     try:
-        if args.log:
+        if log_writer is None and args.log:
             from proteus_edge.edge.mcap_log import McapLog
             log_writer = McapLog(args.log, thumbnails=args.thumbnails > 0)
         runtime = Runtime(localizer, source, log_writer, None, None, rate=args.rate, speed=speed,

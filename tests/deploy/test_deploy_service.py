@@ -1,0 +1,63 @@
+"""`proteus-edge service`: config.toml → the runtime with a rotating, retained MCAP log."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "edge"))
+from edge_testkit import build_bundle, pano_image, truth_xy, write_recording  # noqa: E402
+from mcap.reader import make_reader  # noqa: E402
+
+N = 15
+
+
+def _service(tmp_path, logs: str) -> tuple[subprocess.CompletedProcess, dict]:
+    rec = tmp_path / "rec.mcap"
+    write_recording(rec, n=N, period_ns=200_000_000)               # 3 s at real time
+    bundle = build_bundle(tmp_path / "bundle", [pano_image(i) for i in range(N)],
+                          [truth_xy(i) for i in range(N)], ["L2"] * N)
+    config = tmp_path / "config.toml"
+    config.write_text(f'[run]\nbundle = "{bundle}"\nsource = "{rec}"\nrate = 5\n\n'
+                      f'[logs]\ndirectory = "{tmp_path / "logs"}"\n{logs}')
+    proc = subprocess.run([sys.executable, "-m", "proteus_edge", "service", "--config",
+                           str(config), "--json", str(tmp_path / "report.json")],
+                          capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PROTEUS_NO_PROGRESS="1"))
+    return proc, json.loads((tmp_path / "report.json").read_text()) if proc.returncode == 0 else {}
+
+
+def _poses(path: Path) -> int:
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None, f"{path} unfinished"
+        return sum(1 for _ in reader.iter_messages(topics=["/localization/pose"]))
+
+
+def test_logs_rotate_by_age_and_every_file_is_complete(tmp_path):
+    proc, report = _service(tmp_path, "rotate_s = 1\nrotate_mb = 100\nmax_total_mb = 100\n"
+                                      "min_free_mb = 0\n")
+    assert proc.returncode == 0, proc.stderr
+    files = sorted((tmp_path / "logs").glob("proteus-*.mcap"))
+    assert len(files) >= 3
+    assert sum(_poses(f) for f in files) == report["processed"] > 0   # nothing lost at rotation
+
+
+def test_retention_removes_old_logs_never_the_open_one(tmp_path):
+    proc, report = _service(tmp_path, "rotate_s = 0.5\nrotate_mb = 100\nmax_total_mb = 0.004\n"
+                                      "min_free_mb = 0\n")
+    assert proc.returncode == 0, proc.stderr
+    files = sorted((tmp_path / "logs").glob("proteus-*.mcap"))
+    assert files and files[-1] == Path(report["log"])     # the last one written is kept
+    assert sum(f.stat().st_size for f in files[:-1]) <= 4 * 2**10 * 1.05 + 2**12
+    assert _poses(files[-1]) >= 1
+    assert int(files[-1].stem.rsplit("-", 1)[1]) >= 3      # several rotations happened
+
+
+def test_bad_config_is_one_line(tmp_path):
+    config = tmp_path / "c.toml"
+    config.write_text('[run]\nsorce = "oak:"\n')
+    proc = subprocess.run([sys.executable, "-m", "proteus_edge", "service", "--config",
+                           str(config)], capture_output=True, text=True)
+    assert proc.returncode == 2 and "unknown [run] keys sorce" in proc.stderr

@@ -69,8 +69,9 @@ class LocalizerConfig:
     deck_switch_frames: int = 3     # consecutive frames voting for another deck before it flips
     place_radius_m: float = 3.0     # references closer than this to the top-1 are "the same place"
     margin_full: float = 0.05       # similarity margin at which the confidence saturates
-    min_similarity: float = 0.2     # top-1 cosine below this: lost
-    lost_confidence: float = 0.05   # confidence below this: lost
+    min_similarity: float = 0.2     # chosen reference's cosine below this: lost
+    lost_confidence: float = 0.05   # confidence below this: lost (strongly contradicted)
+    ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
 
 
 @dataclass
@@ -216,8 +217,16 @@ class Localizer:
         if s2_in != sorted(STAGE2_INPUTS):
             raise UserError(f"{where}: stage2.onnx inputs are {s2_in}, contract says "
                             f"{sorted(STAGE2_INPUTS)}")
-        if STAGE2_OUTPUT not in [o.name for o in self.stage2.get_outputs()]:
+        s2_out = [o.name for o in self.stage2.get_outputs()]
+        if STAGE2_OUTPUT not in s2_out:
             raise UserError(f"{where}: stage2.onnx has no {STAGE2_OUTPUT!r} output")
+        # p_init and the similarity weights, when the graph has them, feed the calibrated
+        # confidence (manifest "confidence", fitted by model/confidence.py)
+        self._stage2_outputs = [STAGE2_OUTPUT] + [n for n in ("p_init", "weights") if n in s2_out]
+        self._stage2_extra: dict = {}
+        cal = self.bundle.manifest.get("confidence")
+        self.calibrated = cal if isinstance(cal, dict) and "weights" in cal and \
+            {"p_init", "weights"} <= set(self._stage2_outputs) else None
 
     def _load_map(self) -> None:
         path = self.bundle.file("map.npz")
@@ -316,10 +325,12 @@ class Localizer:
         return self._crop, azimuth
 
     def _run_stage2(self) -> np.ndarray:
-        return self.stage2.run([STAGE2_OUTPUT], {"query_feature": self._qf,
-                                                 "ref_features": self._rf,
-                                                 "ref_positions": self._rp,
-                                                 "azimuths": self._az})[0]
+        outs = self.stage2.run(self._stage2_outputs, {"query_feature": self._qf,
+                                                      "ref_features": self._rf,
+                                                      "ref_positions": self._rp,
+                                                      "azimuths": self._az})
+        self._stage2_extra = dict(zip(self._stage2_outputs[1:], outs[1:]))
+        return outs[0]
 
     def localize(self, frame) -> Estimate:
         import cv2
@@ -351,6 +362,7 @@ class Localizer:
         on_deck = top[self.deck_index[top] == deck]
         ref = int(on_deck[0]) if len(on_deck) else int(top[0])
         sim = float(self._sims[ref])
+        # No reference of the held deck in the top-K: this frame contradicts the deck outright.
         confidence = self._confidence(ref, top, top_sims) if len(on_deck) else 0.0
         coarse = self.positions[ref]
 
@@ -371,7 +383,9 @@ class Localizer:
             out = self._run_stage2()[0]
             if np.all(np.isfinite(out)):
                 position = self.norm.denormalize(out.astype(np.float64))
-                status = "ok"
+                if self.calibrated is not None:
+                    confidence = self._calibrated_confidence(ref, top_sims, position)
+                status = "ok" if confidence >= cfg.ok_confidence else "coarse"
         t4 = time.perf_counter()
 
         if status == "lost":
@@ -390,13 +404,32 @@ class Localizer:
                         "localize": (t4 - t0) * 1e3})
 
     def _confidence(self, ref: int, top: np.ndarray, top_sims: np.ndarray) -> float:
-        """How much better the chosen place matches than the best *other* place: the margin of
-        its similarity over the best top-K reference farther than `place_radius_m` (or on
-        another deck), scaled to [0, 1], times the similarity itself."""
+        """Retrieval confidence: the margin of the chosen reference's similarity over the best
+        top-K reference of another place (farther than `place_radius_m`, or on another deck).
+        Margin 0 (a tie between two places) gives half the similarity, +margin_full or more the
+        similarity itself, -margin_full or less (another place clearly better) zero."""
         cfg = self.config
         d = np.hypot(*(self.positions[top] - self.positions[ref]).T)
         other = (d > cfg.place_radius_m) | (self.deck_index[top] != self.deck_index[ref])
-        rival = float(top_sims[other][0]) if other.any() else float(top_sims[-1]) - cfg.margin_full
-        margin = float(self._sims[ref]) - rival
-        return float(np.clip(margin / cfg.margin_full, 0.0, 1.0) *
+        if other.any():
+            margin = float(self._sims[ref]) - float(top_sims[other][0])
+        else:
+            margin = cfg.margin_full     # every top-K reference is this place
+        return float(np.clip(0.5 + 0.5 * margin / cfg.margin_full, 0.0, 1.0) *
                      np.clip(self._sims[ref], 0.0, 1.0))
+
+    def _calibrated_confidence(self, ref: int, top_sims: np.ndarray, position) -> float:
+        """P(error <= threshold) from the logistic model of model/confidence.py, on the cues
+        it was fitted with: top-1 similarity, top-1 - top-2 margin, log distance of r1 to the
+        history centroid, log distance of the estimate to p_init, max similarity weight."""
+        m = self.calibrated
+        hist = self.norm.denormalize(np.array([h[1] for h in self.history], np.float64))
+        p_init = self.norm.denormalize(self._stage2_extra["p_init"][0].astype(np.float64))
+        w_max = float(np.max(self._stage2_extra["weights"][0]))
+        margin = float(top_sims[0] - top_sims[1]) if len(top_sims) > 1 else 0.0
+        x = np.array([float(top_sims[0]), margin,
+                      math.log(float(np.linalg.norm(self.positions[ref] - hist.mean(0))) + 0.05),
+                      math.log(float(np.linalg.norm(position - p_init)) + 0.05), w_max])
+        z = (x - np.asarray(m["mean"])) / np.asarray(m["std"])
+        logit = float(np.clip(z @ np.asarray(m["weights"]) + float(m["bias"]), -30, 30))
+        return 1.0 / (1.0 + math.exp(-logit))

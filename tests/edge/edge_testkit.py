@@ -138,6 +138,12 @@ def _stage2_model(path: Path) -> None:
         helper.make_node("Add", ["s1", "rsum2"], ["s2"]),
         helper.make_node("Mul", ["s2", "zero"], ["nothing"]),
         helper.make_node("Add", ["mean", "nothing"], ["position"]),
+        # like the real graph: p_init (here the retrieved reference) and similarity weights
+        helper.make_node("Gather", ["ref_positions", "zero_i"], ["p_init"], axis=1),
+        helper.make_node("Shape", ["ref_positions"], ["rp_shape"]),
+        helper.make_node("Slice", ["rp_shape", "zero_i1", "one_i1"], ["n1"]),
+        helper.make_node("Concat", ["n1", "three_i1"], ["w_shape"], axis=0),
+        helper.make_node("Expand", ["w_row", "w_shape"], ["weights"]),
     ]
     graph = helper.make_graph(
         nodes, "stage2_tiny",
@@ -145,8 +151,15 @@ def _stage2_model(path: Path) -> None:
          helper.make_tensor_value_info("ref_features", TensorProto.FLOAT, ["N", 3, FEAT_DIM]),
          helper.make_tensor_value_info("ref_positions", TensorProto.FLOAT, ["N", 3, 2]),
          helper.make_tensor_value_info("azimuths", TensorProto.FLOAT, ["N", 4])],
-        [helper.make_tensor_value_info("position", TensorProto.FLOAT, ["N", 2])],
+        [helper.make_tensor_value_info("position", TensorProto.FLOAT, ["N", 2]),
+         helper.make_tensor_value_info("p_init", TensorProto.FLOAT, ["N", 2]),
+         helper.make_tensor_value_info("weights", TensorProto.FLOAT, ["N", 3])],
         [numpy_helper.from_array(weights, "w"), numpy_helper.from_array(zero, "zero"),
+         numpy_helper.from_array(np.array(0, np.int64), "zero_i"),
+         numpy_helper.from_array(np.array([0], np.int64), "zero_i1"),
+         numpy_helper.from_array(np.array([1], np.int64), "one_i1"),
+         numpy_helper.from_array(np.array([3], np.int64), "three_i1"),
+         numpy_helper.from_array(np.array([[0.5, 0.3, 0.2]], np.float32), "w_row"),
          numpy_helper.from_array(np.array([1], np.int64), "axes1"),
          numpy_helper.from_array(np.array([1, 2], np.int64), "axes12")])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])

@@ -52,6 +52,27 @@ def test_retrieval_history_and_stage2_wiring(bundle_dir):
     assert loc.localize(_frame(5, 5)).status == "coarse"
 
 
+def test_calibrated_confidence_from_the_manifest(bundle_dir, tmp_path):
+    """The logistic confidence of model/confidence.py, carried in the manifest, replaces the
+    retrieval heuristic once stage 2 runs; below ok_confidence the status stays coarse."""
+    b = _copy(bundle_dir, tmp_path / "cal")
+    model = {"features": ["sim_top1", "margin", "log_r1_hist_dist", "log_est_pinit_dist",
+                          "w_max"], "mean": [0.0] * 5, "std": [1.0] * 5,
+             "weights": [4.0, 0.0, 0.0, 0.0, 2.0], "bias": -3.0, "threshold_m": 0.5}
+    _rewrite_manifest(b, lambda m: m.update(confidence=model))
+    loc = Localizer(load_bundle(b, contract=True))
+    assert loc.calibrated is not None
+    est = [loc.localize(_frame(i, i)) for i in range(3)]
+    want = 1.0 / (1.0 + np.exp(-(4.0 * est[2].similarity + 2.0 * 0.5 - 3.0)))   # w_max = 0.5
+    assert est[2].status == "ok" and est[2].confidence == pytest.approx(want, abs=1e-5)
+    assert est[0].confidence != pytest.approx(want, abs=1e-3)   # coarse frames: heuristic
+    model["bias"] = -30.0
+    _rewrite_manifest(b, lambda m: m.update(confidence=model))
+    loc = Localizer(load_bundle(b, contract=True))
+    est = [loc.localize(_frame(i, i)) for i in range(3)]
+    assert est[2].status == "coarse" and est[2].confidence < 0.01
+
+
 def test_one_odd_frame_does_not_flip_the_deck(bundle_dir):
     loc = Localizer(load_bundle(bundle_dir, contract=True),
                     config=LocalizerConfig(top_k=40, deck_switch_frames=3))

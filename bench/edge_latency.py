@@ -8,7 +8,8 @@ Two passes over the same recording, side by side in one run:
      The time a decoded frame waits for the loop's next 5 Hz tick is `wait`, and
      `capture_to_output` = e2e + wait.
   2. as fast as possible (--speed max, every frame): throughput in frames/s.
-peak_rss_mb is the measuring process's peak RSS (it never imports torch).
+peak_rss_mb is the measuring process's peak RSS (it never imports torch). The lost thresholds
+are switched off so stage 2 runs on every frame once the history is full (latency, not accuracy).
 
 Without --bundle, `demo-out/bundle` is used when it exists; otherwise a stand-in is built once
 under .cache/bench-edge/ (in a subprocess, which needs the [train] extra): the real stage-1
@@ -123,7 +124,7 @@ def build_standin(out: Path, map_size: int) -> None:
 # ------------------------------------------------------------------ measuring
 def measure(bundle_path: Path, source: str, threads: int, log_dir: Path) -> dict:
     from proteus_edge.edge.bundle import load_bundle
-    from proteus_edge.edge.localizer import Localizer
+    from proteus_edge.edge.localizer import Localizer, LocalizerConfig
     from proteus_edge.edge.mcap_log import McapLog
     from proteus_edge.edge.runtime import Runtime
     from proteus_edge.edge.sources import min_pano_width_for_crop, open_source
@@ -132,7 +133,11 @@ def measure(bundle_path: Path, source: str, threads: int, log_dir: Path) -> dict
     need = min_pano_width_for_crop(bundle.crop.width, bundle.crop.hfov_deg)
     passes = {}
     for name, speed in (("real_time", 1.0), ("max", None)):
-        localizer = Localizer(bundle, threads=threads)
+        # Lost thresholds off: synthetic panoramas match no map crop well, and stage 2 must run
+        # on every frame with a full history so that its cost is measured.
+        localizer = Localizer(bundle, threads=threads,
+                              config=LocalizerConfig(min_similarity=-2.0, lost_confidence=-1.0,
+                                                     ok_confidence=-1.0))
         src = open_source(source, speed=speed, min_pano_width=need)
         log = McapLog(log_dir / f"{name}.mcap")
         rt = Runtime(localizer, src, log, rate=5.0, speed=speed, bundle_id=bundle.id)

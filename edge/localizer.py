@@ -89,6 +89,7 @@ class Estimate:
     coarse_x: float = math.nan      # the stage-1 position (retrieved crop)
     coarse_y: float = math.nan
     deck_switched: bool = False
+    stage2_ran: bool = False
     latency_ms: dict = field(default_factory=dict)
 
 
@@ -368,9 +369,11 @@ class Localizer:
 
         status = "coarse"
         position = coarse
+        stage2_ms = None
         if sim < cfg.min_similarity or confidence < cfg.lost_confidence:
             status = "lost"
         elif len(self.history) == 2:
+            t_s2 = time.perf_counter()
             self._qf[0] = feat[0]
             self._rf[0, 0] = self.features[ref]
             self._rp[0, 0] = self.positions_norm[ref]
@@ -381,6 +384,7 @@ class Localizer:
                 self._rp[0, slot] = h_pos
                 self._az[0, slot + 1] = h_az
             out = self._run_stage2()[0]
+            stage2_ms = (time.perf_counter() - t_s2) * 1e3
             if np.all(np.isfinite(out)):
                 position = self.norm.denormalize(out.astype(np.float64))
                 if self.calibrated is not None:
@@ -398,9 +402,11 @@ class Localizer:
             deck_index=deck, status=status, confidence=confidence,
             reference_id=self.source_ids[ref], reference_index=ref, similarity=sim,
             azimuth_deg=float(azimuth), coarse_x=float(coarse[0]), coarse_y=float(coarse[1]),
-            deck_switched=switched,
+            deck_switched=switched, stage2_ran=stage2_ms is not None,
             latency_ms={"crop": (t1 - t0) * 1e3, "stage1": (t2 - t1) * 1e3,
-                        "retrieval": (t3 - t2) * 1e3, "stage2": (t4 - t3) * 1e3,
+                        "retrieval": (t3 - t2) * 1e3,
+                        "stage2": stage2_ms if stage2_ms is not None else 0.0,
+                        "decide": (t4 - t3) * 1e3 - (stage2_ms or 0.0),
                         "localize": (t4 - t0) * 1e3})
 
     def _confidence(self, ref: int, top: np.ndarray, top_sims: np.ndarray) -> float:

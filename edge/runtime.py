@@ -29,7 +29,7 @@ log = logging.getLogger("proteus_edge.edge.runtime")
 
 GAP_S = 1.0                    # no frame for this long: a camera gap (counted, logged)
 DIAGNOSTICS_PERIOD_S = 1.0
-STAGES = ("decode", "crop", "stage1", "retrieval", "stage2", "output", "e2e", "wait",
+STAGES = ("decode", "crop", "stage1", "retrieval", "stage2", "decide", "output", "e2e", "wait",
           "capture_to_output")
 
 
@@ -303,8 +303,10 @@ class Runtime:
         s.status[est.status] = s.status.get(est.status, 0) + 1
         lat = s.latencies
         lat["decode"].append(frame.decode_ms)
-        for k in ("crop", "stage1", "retrieval", "stage2"):
+        for k in ("crop", "stage1", "retrieval", "decide"):
             lat[k].append(latency[k])
+        if est.stage2_ran:              # stage 2 runs only with a full history
+            lat["stage2"].append(latency["stage2"])
         lat["output"].append(output_s * 1e3)
         e2e = frame.decode_ms + process_s * 1e3
         lat["e2e"].append(e2e)

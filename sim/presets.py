@@ -4,8 +4,9 @@
   images; generates in well under a minute on two cores.
 - demo: >= 1,200 survey panoramas (1024x512) over the four decks plus two inspection runs
   recorded at 2048x1024 as a real 360° camera would give; ~10 minutes on two cores.
-- xhz: about the paper's Version-1 scale (~3,000 panoramas): a longer vessel, a survey that
-  passes every corridor twice, three inspection runs.
+- xhz: about the paper's Version-1 scale (~3,100 survey panoramas): a longer vessel, a survey
+  that passes every corridor twice and laps the engine room twice, three full inspection runs
+  across all decks (~1,300 panoramas each at 2048x1024: about an hour on two cores).
 """
 from __future__ import annotations
 
@@ -38,14 +39,14 @@ PRESETS: dict[str, dict] = {
         "inspect_scale": 0.2,
     },
     "xhz": {
-        "vessel": {"modules": 10, "engine_length": 30.0, "open_deck_length": 9.0},
+        "vessel": {"modules": 8, "engine_length": 30.0, "open_deck_length": 9.0},
         "survey_size": (1024, 512),
         "replay_size": (2048, 1024),
         "crop_size": 320,
         "frame_stride": 1,
-        "survey_cabins": 2,
+        "survey_cabins": 1,
         "survey_passes": 2,
-        "engine_laps": 3,
+        "engine_laps": 2,
         "inspections": ["inspect_01", "inspect_02", "inspect_03"],
         "inspect_scale": 1.0,
     },

@@ -78,8 +78,9 @@ class RenderScene:
     # ------------------------------------------------------------------ rays
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First hit per ray: (distance, triangle id or -1)."""
-        o = np.ascontiguousarray((origins - self.origin).astype(np.float32))
-        d = np.ascontiguousarray(dirs.astype(np.float32))
+        o = np.empty(dirs.shape, np.float32)
+        o[...] = origins - self.origin.astype(np.float32)
+        d = np.ascontiguousarray(dirs, dtype=np.float32)
         res = self._embree.run(o, d, output=1)
         return res["tfar"], res["primID"]
 
@@ -128,6 +129,8 @@ class RenderScene:
         `pixel_angle` (radians) sets how fine a texture pattern a pixel can resolve."""
         t, prim = self.cast(np.broadcast_to(cam, dirs.shape), dirs)
         hit = prim >= 0
+        if hit.all():                      # indoors: skip the gathers and scatters
+            return self._shade_hits(cam, dirs, t, prim, light, pixel_angle)
         rad = np.empty((len(dirs), 3), np.float32)
         hi = np.nonzero(hit)[0]
         if len(hi):

@@ -78,7 +78,7 @@ class Planner:
         # deck's chronological sequence ends on that deck (its test split is a revisit)
         dest = self.v.deck_of_height(pts[-1][2])
         for i, p in enumerate(pts):
-            self.add(*p, lat=0.0, speed=0.55, deck=dest if i > 0 else None)
+            self.add(*p, lat=0.0, speed=0.7, deck=dest if i > 0 else None)
 
     def landing_to_corridor(self, lvl: str) -> None:
         self.add(self.v.Lc - 0.4, 0.0, LEVEL_Z[lvl], lat=0.2, speed=0.8)
@@ -107,7 +107,7 @@ class Planner:
         self.add(xd, s * cw, z, lat=0.0, speed=0.6)
         self.add(xd, s * 0.35, z, lat=0.3, speed=0.7)
 
-    def open_deck(self, lvl: str, reverse: bool = False, stop: float = 3.0) -> None:
+    def open_deck(self, lvl: str, reverse: bool = False, stop: float = 3.0, short: bool = False) -> None:
         """From the corridor's front end through the door, around the open deck, back in."""
         z = LEVEL_Z[lvl]
         self.corridor_to(lvl, 1.2)
@@ -118,6 +118,9 @@ class Planner:
             loop = [(-1.6, 2.6), (hx, 2.6), (xf + 1.4, 1.8), (xf + 1.4, -1.4),
                     (xf + 2.2, -3.2), (hx, -3.0), (-1.6, -2.4)]
             stops = {2: stop}
+            if short:                    # only round the aft end of the hatch
+                loop = [(-1.6, 2.5), (hx + 0.2, 2.6), (hx + 0.2, -2.6), (-1.6, -2.4)]
+                stops = {1: stop}
         else:
             x = self.v.anchors["open_L3"]["x"]
             loop = [(x, 1.5), (x, 5.2), (x, 1.0), (x, -1.5), (x, -5.2), (x, -1.0)]

@@ -96,24 +96,27 @@ def inspection_steps(name: str, vessel: Vessel, scale: float) -> list:
     Lc, m = vessel.Lc, vessel.params.modules
     k_mid = max(0, int(m * 0.6))
     if name == "inspect_01":     # afternoon: L1 corridor -> stairs -> L2 corridor (-> open deck)
-        steps = [("at", "L1", Lc * (1 - 0.6 * scale) if scale >= 0.5 else Lc * 0.75)]
+        steps = [("at", "L1", Lc * (1 - 0.6 * scale) if scale >= 0.5 else Lc - 2.5)]
         if scale >= 0.5:
             steps.append(("cabin", "L1", k_mid, 1))
         steps += [("landing", "L1"), ("stairs", "L1", True)]
         if scale >= 1:
             steps += [("open_deck", "L2", {"reverse": True}), ("landing", "L2"),
                       ("stairs", "L1", False), ("stairs", "L0", False), ("engine_loop", {"reverse": True})]
-        else:
+        elif scale >= 0.5:
             steps += [("corridor", "L2", Lc * (1 - 0.35 * scale), -0.1)]
+        else:
+            steps += [("corridor", "L2", Lc - 2.0, -0.1)]
         return steps
     if name == "inspect_02":     # night: out onto the open deck of L2, then down to the engine room
-        steps = [("at", "L2", min(Lc - 1.0, 1.5 + 2 * MODULE * scale)), ("open_deck", "L2", {"stop": 1.5})]
+        steps = [("at", "L2", min(Lc - 1.0, 1.5 + 2 * MODULE * scale)),
+                 ("open_deck", "L2", {"stop": 1.5, "short": scale < 0.5})]
         if scale >= 1:
             steps += [("landing", "L2"), ("stairs", "L2", True), ("open_deck", "L3", {"reverse": True}),
                       ("landing", "L3"), ("stairs", "L2", False), ("stairs", "L1", False),
                       ("stairs", "L0", False), ("engine_loop", {"fraction": 0.6})]
         else:
-            steps += [("corridor", "L2", 2.5)]
+            steps += [("corridor", "L2", 2.5 if scale >= 0.5 else 1.5)]
         return steps
     if name == "inspect_03":     # dusk: engine room loop, then L1 and L3 corridors
         return [("start", "L0"), ("engine_loop", {"reverse": False}), ("stairs", "L0", True),

@@ -51,8 +51,9 @@ fuzz:
 	cmake --build build/firmware_bridge_fuzz --target fuzz_build test_proteus_fb
 	firmware_bridge/c/fuzz/run.sh build/firmware_bridge_fuzz $(FUZZ_SECONDS)
 
+# The whole job on the sample vessel; the vessel and trained models are cached in .cache/.
 demo: venv
-	$(BIN)/proteus-edge sim --preset demo --seed 7 --out demo-out/vessel --json demo-out/sim-report.json
+	$(BIN)/proteus-edge demo --preset demo --out demo-out --cache .cache --json demo-out/demo.json
 
 bench: venv
 	@mkdir -p bench/results

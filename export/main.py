@@ -279,6 +279,10 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
                     "descriptor_dim": int(descq.shape[1]), "feature_dim": int(featq.shape[1])},
             "latency_budget_ms": LATENCY_BUDGET_MS,
             "selftest": selftest,
+            # The calibrated confidence model of training (model/confidence.py), numpy-evaluable
+            # on the device from stage 2's p_init and weights outputs.
+            "confidence": (json.loads((models / "confidence.json").read_text())
+                           if (models / "confidence.json").is_file() else None),
             "parity": {"torch_onnx": report["parity_torch_onnx"], "precision": change,
                        "fp32": score32["mean_over_decks"],
                        precision: scoreq["mean_over_decks"],

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -28,7 +29,10 @@ PRESETS = {
     "tiny": {"seed": 0, "sim": [],
              "train": ["--input-size", "128", "--s1-epochs", "1", "--s1-anchors", "200",
                        "--epochs", "4"],
-             "export": ["--calib-images", "64"], "run_speed": "4"},
+             # About 35 test queries: one query is ~3 points of R@1, so the default 1-point
+             # int8 tolerance is below what this vessel can measure.
+             "export": ["--calib-images", "64", "--tol-r1", "10", "--tol-stage2", "25"],
+             "run_speed": "4"},
 }
 PROTOCOLS = ("xhz", "closed-loop", "separate-run")
 
@@ -118,22 +122,24 @@ def run_demo(args) -> int:
 
     # 5 Hz run with the serial feed going into `listen` through a null-modem pty pair.
     with NullModem() as cable:
-        listen = subprocess.Popen(
-            steps.cli("listen", "--serial", cable.paths[1], "--jsonl", "--timeout", "5",
-                      "--json", out / "serial.json"),
-            stdout=open(out / "serial-capture.jsonl", "w"), stderr=subprocess.DEVNULL)
-        time.sleep(0.5)   # listen has its port open before the first frame
-        try:
-            steps.run("run-5hz", steps.cli("run", "--bundle", current, "--source", replay,
-                                           "--log", out / "run.mcap", "--serial", cable.paths[0],
-                                           "--rate", 5, "--speed", preset["run_speed"],
-                                           "--json", out / "run.json"), [])
-        finally:
+        with open(out / "serial-capture.jsonl", "w") as capture:
+            listen = subprocess.Popen(
+                steps.cli("listen", "--serial", cable.paths[1], "--jsonl",
+                          "--json", out / "serial.json"), stdout=capture, stderr=subprocess.DEVNULL)
+            time.sleep(1.0)   # listen has its port open before the first frame
             try:
-                listen.wait(timeout=20)   # it stops after 5 s of silence
-            except subprocess.TimeoutExpired:
-                listen.terminate()
-                listen.wait()
+                steps.run("run-5hz", steps.cli("run", "--bundle", current, "--source", replay,
+                                               "--log", out / "run.mcap", "--serial",
+                                               cable.paths[0], "--rate", 5, "--speed",
+                                               preset["run_speed"], "--json", out / "run.json"), [])
+            finally:
+                time.sleep(0.5)                      # the last frames cross the cable
+                listen.send_signal(signal.SIGINT)    # listen writes its report and exits
+                try:
+                    listen.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    listen.kill()
+                    listen.wait()
     steps.run("run-max", steps.cli("run", "--bundle", current, "--source", replay, "--log",
                                    out / "run-max.mcap", "--speed", "max", "--rate", 1000,
                                    "--json", out / "run-max.json"), [])

@@ -31,13 +31,20 @@ def _describe(ds, views) -> np.ndarray:
     return np.stack([thumbnail(ds.view_path(v)) for v in views])
 
 
-def _match(q_desc, q_views, db_desc, db_views, top_k: int = 5) -> dict:
+def _match(q_desc, q_views, db_desc, db_views, top_k: int = 5, exclude_self: bool = True) -> dict:
     sims = q_desc @ db_desc.T
     top = np.argsort(-sims, axis=1)[:, :top_k]
     qxy = np.array([[v.frame.x, v.frame.y] for v in q_views])
     dxy = np.array([[v.frame.x, v.frame.y] for v in db_views])
     ddeck = np.array([v.frame.deck for v in db_views])
     dist = np.linalg.norm(dxy[top] - qxy[:, None, :], axis=2)
+    # is there a positive at all among the other frames (not the query's own other yaws)?
+    dkey = np.array([v.frame.key for v in db_views])
+    qkey = np.array([v.frame.key for v in q_views])
+    full = np.linalg.norm(dxy[None, :, :] - qxy[:, None, :], axis=2)
+    if exclude_self:
+        full[qkey[:, None] == dkey[None, :]] = np.inf
+    has_pos = full.min(axis=1) <= POSITIVE_M
     per_deck = {}
     qdeck = np.array([v.frame.deck for v in q_views])
     for deck in sorted(set(qdeck)):
@@ -50,6 +57,7 @@ def _match(q_desc, q_views, db_desc, db_views, top_k: int = 5) -> dict:
             "r_at_5": round(float((dist[m] <= POSITIVE_M).any(axis=1).mean()), 4),
             "cross_deck": round(float((ddeck[top[m, 0]] != deck).mean()), 4),
             "median_error_m": round(float(np.median(dist[m, 0])), 2),
+            "positive_in_other_frames": round(float(has_pos[m].mean()), 4),
         }
     far = dist[:, 0] > POSITIVE_M
     return {"per_deck": per_deck,

@@ -191,7 +191,7 @@ class RenderScene:
                 d2 = Lx * Lx + Ly * Ly + Lz * Lz + np.float32(0.05)
                 inv = 1.0 / np.sqrt(d2)
                 cos = np.maximum((Lx * nx[lo:hi] + Ly * ny[lo:hi] + Lz * nz[lo:hi]) * inv, 0.0)
-                down = 0.35 + 0.65 * np.maximum(Lz * inv, 0.0)             # fixtures shine down
+                down = 0.15 + 0.85 * np.maximum(Lz * inv, 0.0)             # fixtures shine down
                 win = np.maximum(1.0 - d2 * (1.0 / R2), 0.0)
                 f = cos * down * win * win * (inv * inv)
                 acc[:, lo:hi] += self.lamp_col[li][:, None] * f[None, :]

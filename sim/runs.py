@@ -166,7 +166,7 @@ def make_runs(vessel: Vessel, cfg: dict, seed: int) -> list[RunSpec]:
                            style=WalkStyle(1.62, 0.25, 1.0, 18.0, 0.03)),
         "inspect_02": dict(tod="22:40", hours=13.17, day=False, el=-20.0, gain=0.75, tint=(0.92, 0.98, 1.1),
                            p_off=0.25, sections=3,
-                           sensor=SensorSettings(1.1, 5.0, 1 / 30, 0.003, 0.0006, (0.96, 1.0, 1.06), 0.5, 1.04, 0.2, 75),
+                           sensor=SensorSettings(1.1, 5.0, 1 / 30, 0.003, 0.0006, (0.98, 1.0, 1.03), 0.3, 1.04, 0.2, 75),
                            style=WalkStyle(1.78, -0.22, 1.2, 16.0, 0.022)),
         "inspect_03": dict(tod="18:50", hours=9.33, day=True, el=4.0, gain=0.95, tint=(1.0, 0.97, 0.95),
                            p_off=0.1, sections=1,

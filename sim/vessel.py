@@ -35,6 +35,7 @@ MODULE = 3.0           # corridor module length
 CORRIDOR_HALF = 0.8
 CABIN_OUTER = 4.4
 SHAFT_HALF = 2.2
+SHAFT_OUT = SHAFT_HALF + 0.1   # outer face of the shaft walls: slabs stop there (no coplanar faces)
 HOUSE_HALF = 4.5
 HULL_HALF = 7.5
 TREAD = 0.26
@@ -248,19 +249,19 @@ class Vessel:
         # L2 level: the weather deck over the hull, with a hole for the stairwell shaft
         z0, z1 = 7.75, 8.0
         deck = self.m("deck_paint")
-        b.box((-Lo, -HULL_HALF, z0), (Lc, HULL_HALF, z1), deck)
-        b.box((Lc, -HULL_HALF, z0), (X1 + 0.5, -SHAFT_HALF, z1), deck)
-        b.box((Lc, SHAFT_HALF, z0), (X1 + 0.5, HULL_HALF, z1), deck)
-        b.box((X1, -SHAFT_HALF, z0), (X1 + 0.5, SHAFT_HALF, z1), deck)
+        b.box((-Lo, -HULL_HALF, z0), (Lc - 0.1, HULL_HALF, z1), deck)
+        b.box((Lc - 0.1, -HULL_HALF, z0), (X1 + 0.5, -SHAFT_OUT, z1), deck)
+        b.box((Lc - 0.1, SHAFT_OUT, z0), (X1 + 0.5, HULL_HALF, z1), deck)
+        b.box((X1, -SHAFT_OUT, z0), (X1 + 0.5, SHAFT_OUT, z1), deck)
         # L3 level floor (house + bridge wings) and the roof
         for zz0, zz1, x_front, half, mat in ((10.75, 11.0, -2.5, HULL_HALF, deck),
                                              (13.6, 14.0, -0.3, HOUSE_HALF + 0.3, self.m("house_white"))):
-            b.box((x_front, -half, zz0), (Lc, half, zz1), mat)
+            b.box((x_front, -half, zz0), (Lc - 0.1, half, zz1), mat)
             if zz0 < 13:
-                b.box((Lc, -HOUSE_HALF, zz0), (X1, -SHAFT_HALF, zz1), mat)
-                b.box((Lc, SHAFT_HALF, zz0), (X1, HOUSE_HALF, zz1), mat)
+                b.box((Lc - 0.1, -HOUSE_HALF, zz0), (X1, -SHAFT_OUT, zz1), mat)
+                b.box((Lc - 0.1, SHAFT_OUT, zz0), (X1, HOUSE_HALF, zz1), mat)
             else:
-                b.box((Lc, -half, zz0), (X1 + 0.3, half, zz1), mat)
+                b.box((Lc - 0.1, -half, zz0), (X1 + 0.3, half, zz1), mat)
         # the house exterior: front and side walls above the weather deck, aft wall
         white = self.m("house_white")
         b.box((X1, -HOUSE_HALF, 8.0), (X1 + 0.1, HOUSE_HALF, 13.6), white)
@@ -273,9 +274,9 @@ class Vessel:
         cw = CORRIDOR_HALF
         # floor (L1's floor slab sits over the engine hall ceiling; L2/L3 floors are the slabs)
         if lvl == "L1":
-            b.box((-0.1, -HOUSE_HALF, zb - 0.2), (Lc, HOUSE_HALF, zb), self.m("corr_floor"))
-            b.box((Lc, -HOUSE_HALF, zb - 0.2), (self.X1, -SHAFT_HALF, zb), self.m("corr_floor"))
-            b.box((Lc, SHAFT_HALF, zb - 0.2), (self.X1, HOUSE_HALF, zb), self.m("corr_floor"))
+            b.box((-0.1, -HOUSE_HALF, zb - 0.2), (Lc - 0.1, HOUSE_HALF, zb), self.m("corr_floor"))
+            b.box((Lc - 0.1, -HOUSE_HALF, zb - 0.2), (self.X1, -SHAFT_OUT, zb), self.m("corr_floor"))
+            b.box((Lc - 0.1, SHAFT_OUT, zb - 0.2), (self.X1, HOUSE_HALF, zb), self.m("corr_floor"))
         else:
             b.box((0, -cw, zb), (Lc, cw, zb + 0.005), self.m("corr_floor"))
         # ceilings
@@ -417,7 +418,7 @@ class Vessel:
         steel, rail = self.m("stair_steel"), self.m("yellow_rail")
         for lvl in ("L0", "L1", "L2", "L3"):
             zb = LEVEL_Z[lvl]
-            b.box((Lc, -SHAFT_HALF + 0.01, zb - 0.15), (Lc + 1.4, SHAFT_HALF - 0.01, zb), steel)
+            b.box((Lc - 0.1, -SHAFT_HALF + 0.01, zb - 0.15), (Lc + 1.4, SHAFT_HALF - 0.01, zb), steel)
             self.add_lamp(b, (Lc + 0.7, -SHAFT_HALF + 0.35, zb + 2.45), 5000, 1.3, room,
                           "stairwell", fixture=(0.5, 0.14))
             deck_no = int(lvl[1])
@@ -451,9 +452,9 @@ class Vessel:
         half = 7.0
         rng = np.random.default_rng([self.seed, 500])
         b.box((Xh0, -half, -0.2), (X1, half, 0.0), self.m("er_floor"))
-        b.box((Xh0, -half, H), (Lc, half, H + 0.2), self.m("er_ceiling"))
-        b.box((Lc, -half, H), (X1, -SHAFT_HALF, H + 0.2), self.m("er_ceiling"))
-        b.box((Lc, SHAFT_HALF, H), (X1, half, H + 0.2), self.m("er_ceiling"))
+        b.box((Xh0, -half, H), (Lc - 0.1, half, H + 0.2), self.m("er_ceiling"))
+        b.box((Lc - 0.1, -half, H), (X1, -SHAFT_OUT, H + 0.2), self.m("er_ceiling"))
+        b.box((Lc - 0.1, SHAFT_OUT, H), (X1, half, H + 0.2), self.m("er_ceiling"))
         wall = self.m("er_wall")
         for s in (-1, 1):
             b.box((Xh0, s * half, 0), (X1, s * (half + 0.1), H), wall)

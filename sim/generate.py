@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 from dataclasses import asdict
@@ -91,7 +92,7 @@ def _render_task(task: tuple) -> tuple:
 
     ri, frame, scene_id, x, y, z, heading, speed, yaw_rate, xhz_root = task
     run = _W["runs"][ri]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     scene, light = _scene_for_run(ri)
     w, h = run["size"]
     hdr = render_pano(scene, (x, y, z), heading, w, h, light)
@@ -113,7 +114,7 @@ def _render_task(task: tuple) -> tuple:
     for yaw, view in six_views(decoded, CROP_HFOV, _W["crop"]).items():
         (root / f"yaw_{yaw}").mkdir(exist_ok=True)
         (root / f"yaw_{yaw}" / name).write_bytes(camera.jpeg(view, XHZ_JPEG_QUALITY))
-    return ri, frame, data, t_render, time.perf_counter() - t0
+    return ri, frame, data, t_render, time.perf_counter() - t0, time.process_time() - c0
 
 
 # ---------------------------------------------------------------------- main side
@@ -163,6 +164,7 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
     _clean(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    load_start = _loadavg()
 
     vessel = Vessel(seed, VesselParams(**cfg["vessel"]))
     runs = make_runs(vessel, cfg, seed)
@@ -206,9 +208,10 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
     writers_m = {r.name: McapRunWriter(out / "recordings" / f"{r.name}.mcap", r.name) for r in runs}
     render_s = {r.name: 0.0 for r in runs}
     frame_s = {r.name: 0.0 for r in runs}
+    cpu_s = {r.name: 0.0 for r in runs}
 
     def consume(results):
-        for ri, frame, data, t_render, t_frame in results:
+        for ri, frame, data, t_render, t_frame, c_frame in results:
             run = runs[ri]
             lab = label_fields(run, pose_of[(ri, frame)])
             writers_x[run.name].add(**lab)
@@ -217,6 +220,7 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
                                     frame)
             render_s[run.name] += t_render
             frame_s[run.name] += t_frame
+            cpu_s[run.name] += c_frame
 
     t_render0 = time.perf_counter()
     init_args = (seed, cfg["vessel"], run_dicts, cfg["crop_size"], xhz_size)
@@ -251,15 +255,29 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
         "times_s": {"total": round(total, 2), "planning": round(t_plan, 2),
                     "rendering_wall": round(t_render_total, 2), "floorplans": round(t_floor, 2),
                     "difficulty": round(t_diff, 2),
-                    "render_cpu_per_run": {k: round(v, 2) for k, v in render_s.items()},
-                    "frame_cpu_per_run": {k: round(v, 2) for k, v in frame_s.items()}},
+                    # worker-side seconds per run: wall time (grows when the machine is shared)
+                    # and CPU time of the worker process (what the work itself costs)
+                    "render_wall_per_run": {k: round(v, 2) for k, v in render_s.items()},
+                    "frame_wall_per_run": {k: round(v, 2) for k, v in frame_s.items()},
+                    "frame_cpu_per_run": {k: round(v, 2) for k, v in cpu_s.items()},
+                    "cpu_s_per_frame": {r.name: round(cpu_s[r.name] / max(1, per_run[r.name]), 3)
+                                        for r in runs}},
         "panoramas_per_second": round(len(tasks) / max(t_render_total, 1e-9), 3),
+        "machine": {"cpus": os.cpu_count(), "load_average_start": load_start,
+                    "load_average_end": _loadavg()},
         "difficulty": diff,
     }
     write_json(out / "report.json", report)
     write_json(json_path, report)
     done.write_text(json.dumps(marker))
     return report
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
 
 
 def label_fields(run, p) -> dict:

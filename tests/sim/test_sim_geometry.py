@@ -79,7 +79,7 @@ def test_stored_panorama_is_reproduced_from_its_labels(tiny_sim, tmp_path):
     stored = cv2.imread(str(out / "survey" / "008" / "pano" / row["image"])).astype(int)
 
     def rerender(h):
-        _, _, data, _, _ = generate._render_task((0, frame, "008", x, y, z, h, 0.0, 0.0, str(tmp_path)))
+        _, _, data, *_ = generate._render_task((0, frame, "008", x, y, z, h, 0.0, 0.0, str(tmp_path)))
         return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).astype(int)
 
     assert np.abs(rerender(heading) - stored).mean() < 3.0

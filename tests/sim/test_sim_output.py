@@ -115,3 +115,27 @@ def test_cli_skips_complete_output_and_rejects_bad_size(tiny_sim, tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "twice as wide as high" in bad.stderr
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.slow
+def test_partial_output_is_regenerated(tiny_sim, tmp_path):
+    """An interrupted generation (no DONE marker, half the files) is redone from scratch and
+    ends identical to a complete one."""
+    import shutil
+
+    from proteus_edge.sim import generate
+
+    out, report = tiny_sim
+    partial = tmp_path / "tiny"
+    shutil.copytree(out, partial)
+    (partial / "DONE").unlink()
+    (partial / "survey" / "011" / "labels.csv").write_text("image,frame\n")      # truncated
+    shutil.rmtree(partial / "runs" / "inspect_02")
+    (partial / "survey" / "011" / "pano" / "stale.jpg").write_bytes(b"old")
+    again = generate.main("tiny", report["seed"], partial, workers=2, show_progress=False)
+    assert again["cached"] is False and (partial / "DONE").is_file()
+    assert not (partial / "survey" / "011" / "pano" / "stale.jpg").exists()
+    for scene in SCENES:
+        assert (partial / "survey" / scene / "labels.csv").read_bytes() == \
+            (out / "survey" / scene / "labels.csv").read_bytes()
+    assert XHZDataset.load(partial / "runs" / "inspect_02").frames()

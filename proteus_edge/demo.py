@@ -24,7 +24,9 @@ from proteus_edge.report import write_json
 
 PRESETS = {
     # The sample vessel of the README.
-    "demo": {"seed": 7, "sim": [], "train": [], "export": [], "run_speed": "1"},
+    # Stage 2 for 3 epochs: on two cores the default 12 take ~10 min alone (measured: 3 epochs
+    # 190 s, val mean 0.236 m), and the demo's budget is 30 min for everything.
+    "demo": {"seed": 7, "sim": [], "train": ["--epochs", "3"], "export": [], "run_speed": "1"},
     # A few minutes end to end, for the slow end-to-end test.
     "tiny": {"seed": 0, "sim": [],
              "train": ["--input-size", "128", "--s1-epochs", "1", "--s1-anchors", "200",

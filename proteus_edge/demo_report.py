@@ -48,49 +48,60 @@ def read_run_log(path: Path) -> dict[str, np.ndarray]:
             "status": np.array([r.get("status") for r in s])}
 
 
+def _deck_of(y: np.ndarray) -> np.ndarray:
+    """Index of the deck whose Y offset (−75, −25, 25, 75) is nearest: ship frame → deck."""
+    return np.clip(np.round((np.asarray(y) + 75.0) / 50.0), 0, 3).astype(int)
+
+
 def plot_floorplans(run: dict, map_xy: np.ndarray, map_deck: np.ndarray, y_offsets: dict,
                     out: Path) -> list[Path]:
+    """One plan per deck in deck-local metres. Estimates that landed on another deck are drawn
+    at their place on that deck's plan position, marked and coloured by the decks crossed, with
+    a line to the truth, as the paper's cross-layer figure does."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     written = []
+    offsets = np.array([y_offsets[d] for d in DECKS])
     crossed_colour = {1: "tab:blue", 2: "tab:purple", 3: "tab:orange"}
-    for deck in DECKS:
+    for k, deck in enumerate(DECKS):
         sel = run["truth_deck"] == deck
         if not sel.any():
             continue
-        off = y_offsets[deck]
         fig, ax = plt.subplots(figsize=(10, 6), dpi=110)
         m = map_deck == deck
-        ax.scatter(map_xy[m, 0], map_xy[m, 1] - off, s=2, c="0.85", label="survey map")
-        ax.plot(run["gt_x"][sel], run["gt_y"][sel] - off, "-", c="k", lw=1.5, label="ground truth")
-        ax.scatter(run["coarse_x"][sel], run["coarse_y"][sel] - off, s=10, c="tab:red",
-                   marker="x", label="stage 1 (retrieved)")
-        ax.plot(run["x"][sel], run["y"][sel] - off, ".-", c="tab:green", lw=0.8, ms=3,
-                label="stage 2 (estimate)")
-        # Corrections: a mis-retrieval (> 0.5 m) joined to the stage-2 estimate it became.
-        err1 = np.hypot(run["coarse_x"] - run["gt_x"], run["coarse_y"] - run["gt_y"])
-        coarse_deck_idx = np.round((run["coarse_y"] + 75) / 50).astype(float)
-        own_idx = DECKS.index(deck)
-        for i in np.flatnonzero(sel & (err1 > 0.5)):
-            crossed = int(abs(coarse_deck_idx[i] - own_idx)) if np.isfinite(coarse_deck_idx[i]) else 0
-            if crossed == 0:
-                ax.plot([run["coarse_x"][i], run["x"][i]],
-                        [run["coarse_y"][i] - off, run["y"][i] - off], c="tab:red", lw=0.4, alpha=0.6)
-            else:   # a cross-deck retrieval: drawn at its deck-local place, coloured by decks crossed
-                cy = run["coarse_y"][i] - y_offsets[DECKS[int(coarse_deck_idx[i])]]
-                ax.plot([run["coarse_x"][i], run["x"][i]], [cy, run["y"][i] - off],
-                        c=crossed_colour.get(crossed, "tab:orange"), lw=0.8, ls="--")
-        for k, c in crossed_colour.items():
-            ax.plot([], [], c=c, ls="--", label=f"cross-deck retrieval, {k} deck{'s' * (k > 1)}")
+        ax.scatter(map_xy[m, 0], map_xy[m, 1] - offsets[k], s=2, c="0.8", label="survey map")
+        gt_x, gt_y = run["gt_x"][sel], run["gt_y"][sel] - offsets[k]
+        ax.plot(gt_x, gt_y, "-", c="k", lw=1.5, label="ground truth")
+        for key, colour, marker, label in (("coarse", "tab:red", "x", "stage 1 (retrieved)"),
+                                           ("", "tab:green", "o", "stage 2 (estimate)")):
+            x = run[f"{key}_x" if key else "x"][sel]
+            y = run[f"{key}_y" if key else "y"][sel]
+            d = _deck_of(y)
+            same = d == k
+            ax.scatter(x[same], y[same] - offsets[k], s=9, c=colour, marker=marker, label=label)
+            # Same-deck mistakes (> 0.5 m): a thin line to where the robot really was.
+            far = same & (np.hypot(x - run["gt_x"][sel], y - run["gt_y"][sel]) > 0.5)
+            for i in np.flatnonzero(far):
+                ax.plot([x[i], gt_x[i]], [y[i] - offsets[k], gt_y[i]], c=colour, lw=0.3, alpha=0.5)
+            for i in np.flatnonzero(~same):   # cross-deck: at its deck-local place, dashed
+                c = crossed_colour[int(abs(d[i] - k))]
+                ax.plot([x[i], gt_x[i]], [y[i] - offsets[d[i]], gt_y[i]], c=c, lw=0.6, ls="--")
+        for n, c in crossed_colour.items():
+            ax.plot([], [], c=c, ls="--", label=f"on another deck ({n} deck{'s' * (n > 1)} off)")
+        e1 = np.hypot(run["coarse_x"][sel] - run["gt_x"][sel], run["coarse_y"][sel] - run["gt_y"][sel])
         e2 = np.hypot(run["x"][sel] - run["gt_x"][sel], run["y"][sel] - run["gt_y"][sel])
-        ax.set_title(f"{deck}: {sel.sum()} frames, stage 1 mean {np.nanmean(err1[sel]):.2f} m, "
-                     f"stage 2 mean {np.nanmean(e2):.2f} m")
+        ax.set_title(f"{deck}: {sel.sum()} frames; stage 1 mean {np.nanmean(e1):.2f} m, "
+                     f"stage 2 mean {np.nanmean(e2):.2f} m; wrong deck {np.mean(_deck_of(run['y'][sel]) != k):.0%}")
         ax.set_xlabel("x (m)")
-        ax.set_ylabel(f"y (m, deck-local; ship frame y = local {off:+.0f})")
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_ylabel(f"y (m, deck-local; ship frame y = local {offsets[k]:+.0f})")
+        if m.any():   # frame the deck's surveyed area
+            lo, hi = map_xy[m].min(0), map_xy[m].max(0)
+            ax.set_xlim(lo[0] - 3, hi[0] + 3)
+            ax.set_ylim(lo[1] - offsets[k] - 3, hi[1] - offsets[k] + 3)
+        ax.set_aspect("equal", adjustable="box")
         ax.legend(loc="best", fontsize=7)
         path = out / f"floorplan_{deck}.png"
         fig.tight_layout()

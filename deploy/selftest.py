@@ -59,7 +59,9 @@ def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
     error = math.hypot(last.x - meta["x"], last.y - meta["y"])
     if not all(math.isfinite(e.x) and math.isfinite(e.y) for e in estimates):
         problems.append("non-finite position")
-    if last.status != "ok":
+    # The machinery must work end to end: stage 2 ran on the last frame (its history full).
+    # A low confidence ("coarse" after stage 2) is the model's business, not a broken install.
+    if not last.stage2_ran or last.status == "lost":
         problems.append(f"last recorded frame gave status {last.status} (stage 2 did not run)")
     if error > MAX_ERROR_M:
         problems.append(f"recorded frame localized {error:.1f} m from where it was taken")

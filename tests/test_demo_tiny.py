@@ -26,7 +26,10 @@ def test_demo_tiny_end_to_end_then_cached(tmp_path):
     for protocol in ("xhz", "closed-loop", "separate-run"):
         entry = report["eval"][protocol]
         assert entry["protocol"] == protocol
-        assert set(entry["decks"]) == {"L0", "L1", "L2", "L3"}
+        decks = set(entry["decks"])
+        # The survey has every deck; the inspection runs walk some of them.
+        assert decks == {"L0", "L1", "L2", "L3"} if protocol != "separate-run" \
+            else decks and decks <= {"L0", "L1", "L2", "L3"}
         for key in ("n", "r1", "r5", "stage1_mean", "stage1_p90", "stage2_mean", "stage2_p90",
                     "extrap_mean", "pinit_mean"):
             assert key in entry["mean_over_decks"]

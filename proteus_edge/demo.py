@@ -11,7 +11,6 @@ command line), so a second run reuses the cache.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -68,7 +67,8 @@ class Steps:
             **popen) -> None:
         stamp = (stamp_dir or self.out) / f".stamp-{name}.json"
         key = {"cmd": cmd[2:]}
-        if all(p.exists() for p in outputs) and stamp.is_file() \
+        # A step without outputs to reuse (flash, the edge runs) always runs.
+        if outputs and all(p.exists() for p in outputs) and stamp.is_file() \
                 and json.loads(stamp.read_text()) == key:
             self.skipped.append(name)
             print(f"== {name}: up to date, skipped", file=sys.stderr)
@@ -116,7 +116,7 @@ def run_demo(args) -> int:
               [bundle / "manifest.json", out / "export.json"])
     root = out / "robot"
     steps.run("flash", steps.cli("flash", bundle, "--root", root, "--json", out / "flash.json"),
-              [])   # always: flashing an installed release re-verifies it and is quick
+              [])   # flashing an installed release re-verifies it and is quick
 
     recordings = sorted((vessel / "recordings").glob("inspect_*.mcap"))
     if not recordings:

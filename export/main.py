@@ -235,13 +235,15 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
 
         # map storage: float16 when R@1 is unchanged (measured)
         from proteus_edge.model import metrics
-        q = np.flatnonzero((table.split == "test") & (table.yaw == 0))
-        db = np.flatnonzero(((table.split == "test") & (table.yaw != 0)) | (table.split != "test"))
-        top_full = metrics.retrieve(descq[q], descq[db], k=1)[0]
-        top_half = metrics.retrieve(descq[q].astype(np.float16).astype(np.float32),
-                                    descq[db].astype(np.float16).astype(np.float32), k=1)[0]
-        r1_full = metrics.recall_at(table.xy[q], table.xy[db], top_full, 1).mean() * 100
-        r1_half = metrics.recall_at(table.xy[q], table.xy[db], top_half, 1).mean() * 100
+        from proteus_edge.model.evaluate import survey_queries
+
+        def pooled_r1(desc):
+            Q = survey_queries(table, desc, featq)
+            top = metrics.retrieve(Q["q_desc"], Q["db_desc"], k=1)[0]
+            return metrics.recall_at(Q["q_xy"], Q["db_xy"], top, 1).mean() * 100
+
+        r1_full = pooled_r1(descq)
+        r1_half = pooled_r1(descq.astype(np.float16).astype(np.float32))
         map_dtype = np.float16 if r1_half == r1_full else np.float32
         report["map_storage"] = {"dtype": np.dtype(map_dtype).name, "r1_float32": r1_full,
                                  "r1_float16": r1_half}

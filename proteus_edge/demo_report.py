@@ -48,9 +48,9 @@ def read_run_log(path: Path) -> dict[str, np.ndarray]:
             "status": np.array([r.get("status") for r in s])}
 
 
-def _deck_of(y: np.ndarray) -> np.ndarray:
-    """Index of the deck whose Y offset (−75, −25, 25, 75) is nearest: ship frame → deck."""
-    return np.clip(np.round((np.asarray(y) + 75.0) / 50.0), 0, 3).astype(int)
+def _deck_of(y: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Index of the deck whose Y offset is nearest: a ship-frame position → its deck."""
+    return np.abs(np.asarray(y)[:, None] - offsets[None, :]).argmin(axis=1)
 
 
 def plot_floorplans(run: dict, map_xy: np.ndarray, map_deck: np.ndarray, y_offsets: dict,
@@ -79,7 +79,7 @@ def plot_floorplans(run: dict, map_xy: np.ndarray, map_deck: np.ndarray, y_offse
                                            ("", "tab:green", "o", "stage 2 (estimate)")):
             x = run[f"{key}_x" if key else "x"][sel]
             y = run[f"{key}_y" if key else "y"][sel]
-            d = _deck_of(y)
+            d = _deck_of(y, offsets)
             same = d == k
             ax.scatter(x[same], y[same] - offsets[k], s=9, c=colour, marker=marker, label=label)
             # Same-deck mistakes (> 0.5 m): a thin line to where the robot really was.
@@ -94,7 +94,7 @@ def plot_floorplans(run: dict, map_xy: np.ndarray, map_deck: np.ndarray, y_offse
         e1 = np.hypot(run["coarse_x"][sel] - run["gt_x"][sel], run["coarse_y"][sel] - run["gt_y"][sel])
         e2 = np.hypot(run["x"][sel] - run["gt_x"][sel], run["y"][sel] - run["gt_y"][sel])
         ax.set_title(f"{deck}: {sel.sum()} frames; stage 1 mean {np.nanmean(e1):.2f} m, "
-                     f"stage 2 mean {np.nanmean(e2):.2f} m; wrong deck {np.mean(_deck_of(run['y'][sel]) != k):.0%}")
+                     f"stage 2 mean {np.nanmean(e2):.2f} m; wrong deck {np.mean(_deck_of(run['y'][sel], offsets) != k):.0%}")
         ax.set_xlabel("x (m)")
         ax.set_ylabel(f"y (m, deck-local; ship frame y = local {offsets[k]:+.0f})")
         if m.any():   # frame the deck's surveyed area

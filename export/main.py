@@ -137,6 +137,13 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
                                for i in np.linspace(0, len(table) - 1, 8).astype(int)])
         if stage1_onnx is not None:
             report["user_stage1"] = validate_stage1_onnx(stage1_onnx, size, samples)
+            # Stage 2 reads stage 1's feature output: it must have been trained on this model.
+            user_dim, s2_dim = report["user_stage1"]["feature_dim"], int(cfg2["feature_dim"])
+            if user_dim != s2_dim:
+                raise UserError(
+                    f"{stage1_onnx}: its 'feature' output has {user_dim} values but the stage 2 "
+                    f"in {models} was trained on {s2_dim}-value features; train stage 2 on this "
+                    f"model's features (proteus-edge train --stage 2) before exporting it")
             shutil.copyfile(stage1_onnx, fp32)
         else:
             s1 = load_stage1(models)

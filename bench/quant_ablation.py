@@ -1,0 +1,267 @@
+"""Stage-1 int8 quantization settings side by side: 1-thread latency at batch 1 against fp32
+measured in the same run, descriptor cosine to fp32 on held-out crops, and R@1/R@5 and the
+stage-2 mean change on the paper's test protocol, with the map encoded by each quantized model.
+
+    python bench/quant_ablation.py --models .cache/models-demo-7 --data .cache/vessel-demo-7 \\
+        --json bench/results/quant_ablation.json [--settings base,per_tensor,...] [--stage2]
+
+Every setting is calibrated on the same survey crops as `proteus-edge export` (train split,
+rng 0). Calibrations are shared between settings that differ only after calibration (weights,
+reduce_range, excluded nodes). Latency: all models timed in interleaved rounds so they see the
+same machine load; the machine's load average is written beside the figures. Accuracy is scored
+by export's own code (model.evaluate.score on the exported arrays, stage 2 fp32 ONNX).
+`--stage2` also quantizes stage 2's visual path for the best stage-1 setting with a few
+calibrations and reports the stage-2 mean change per deck."""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from proteus_edge.export.quantize import QuantSettings
+from proteus_edge.report import progress, write_json
+
+SETTINGS = {
+    "minmax_pc": QuantSettings(float_first_convs=0),
+    "per_tensor": QuantSettings(per_channel=False, float_first_convs=0),
+    "reduce_range": QuantSettings(reduce_range=True, float_first_convs=0),
+    "percentile": QuantSettings(method="percentile", float_first_convs=0),
+    "entropy": QuantSettings(method="entropy", calib_bins=512, float_first_convs=0),
+    "s8s8": QuantSettings(activation="s8", activation_symmetric=True, float_first_convs=0),
+    "qoperator": QuantSettings(quant_format="qoperator", float_first_convs=0),
+    "float_stem": QuantSettings(float_first_convs=1),
+    "float_stem_dw0": QuantSettings(float_first_convs=2),
+    "float_head": QuantSettings(exclude=("/backbone/conv_head/",), float_first_convs=0),
+    "percentile_float_stem": QuantSettings(method="percentile", float_first_convs=1),
+}
+STAGE2_SETTINGS = {
+    "minmax": QuantSettings(method="minmax"),
+    "percentile": QuantSettings(method="percentile"),
+    "minmax_per_tensor": QuantSettings(method="minmax", per_channel=False),
+    "minmax_phi_only": QuantSettings(method="minmax", only_prefixes=("/phi",)),
+}
+
+
+def cached_crops(ds, table, size: int, cache: Path) -> np.ndarray:
+    """Every reference crop as uint8 [M, H, W, 3] in a memory-mapped file: each setting
+    encodes all of them, and cutting/decoding dominates otherwise."""
+    key = hashlib.sha1(f"{ds.root}|{len(table)}|{size}".encode()).hexdigest()[:12]
+    path, done = cache / f"crops-{key}.u8", cache / f"crops-{key}.done"
+    shape = (len(table), size, size, 3)
+    if not done.is_file():
+        from proteus_edge.model.data import load_view
+
+        cache.mkdir(parents=True, exist_ok=True)
+        mm = np.lib.format.open_memmap(path, "w+", np.uint8, shape)
+        for i in progress(range(len(table)), len(table), "caching crops"):
+            mm[i] = load_view(ds, table.views[i], size)
+        mm.flush()
+        del mm
+        done.touch()
+    return np.load(path, mmap_mode="r")
+
+
+def encode(path: Path, crops: np.ndarray, threads: int, description: str, batch: int = 16):
+    from proteus_edge.export.onnx_models import OnnxStage1
+
+    model = OnnxStage1(path, threads)
+    descs, feats = [], []
+    starts = range(0, len(crops), batch)
+    for s in progress(starts, len(starts), description):
+        x = np.ascontiguousarray(crops[s:s + batch].transpose(0, 3, 1, 2), np.float32) / 255.0
+        d, f = model(x)
+        descs.append(d), feats.append(f)
+    return np.concatenate(descs), np.concatenate(feats)
+
+
+def encode_cached(path: Path, crops: np.ndarray, threads: int, description: str, cache: Path):
+    """`encode`, kept under the cache by the model file's hash (a rerun re-encodes nothing)."""
+    key = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+    hit = cache / f"enc-{key}-{len(crops)}.npz"
+    if hit.is_file():
+        z = np.load(hit)
+        return z["desc"], z["feat"]
+    d, f = encode(path, crops, threads, description)
+    np.savez(hit, desc=d, feat=f)
+    return d, f
+
+
+def time_models(paths: dict[str, Path], x: np.ndarray, rounds: int, runs: int) -> dict:
+    """Median 1-thread latency per model; rounds interleave the models so load hits all."""
+    from proteus_edge.export.quantize import session
+
+    sessions = {k: session(p, 1) for k, p in paths.items()}
+    for s in sessions.values():
+        for _ in range(5):
+            s.run(None, {"image": x})
+    times = {k: [] for k in paths}
+    for _ in progress(range(rounds), rounds, "latency rounds"):
+        for k, s in sessions.items():
+            for _ in range(runs):
+                t0 = time.perf_counter()
+                s.run(None, {"image": x})
+                times[k].append((time.perf_counter() - t0) * 1e3)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--models", type=Path, default=Path(".cache/models-demo-7"))
+    ap.add_argument("--data", type=Path, default=Path(".cache/vessel-demo-7"))
+    ap.add_argument("--settings", default=",".join(SETTINGS),
+                    help=f"comma list of {', '.join(SETTINGS)}")
+    ap.add_argument("--calib-images", type=int, default=256)
+    ap.add_argument("--heldout", type=int, default=256, help="val crops for the cosine")
+    ap.add_argument("--rounds", type=int, default=10)
+    ap.add_argument("--runs", type=int, default=20, help="timed runs per model per round")
+    ap.add_argument("--threads", type=int, default=2, help="threads for encoding the map")
+    ap.add_argument("--stage2", action="store_true", help="also ablate stage-2 int8")
+    ap.add_argument("--stage2-base", default=None,
+                    help="stage-1 setting whose features stage 2 is calibrated and scored on "
+                         "(default: the fastest setting within 1 point of R@1)")
+    ap.add_argument("--cache", type=Path, default=Path(".cache/quant-ablation"))
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    names = [s for s in args.settings.split(",") if s]
+    unknown = [s for s in names if s not in SETTINGS]
+    if unknown:
+        sys.exit(f"quant_ablation: unknown settings {unknown}; choose from {list(SETTINGS)}")
+
+    from proteus_edge.calib.ship import CoordNorm
+    from proteus_edge.export import onnx_export as ox
+    from proteus_edge.export.main import STAGE2_INT8_PREFIXES, _change, _xhz_scores
+    from proteus_edge.export.onnx_models import OnnxStage2Runner
+    from proteus_edge.export.quantize import calibrate, quantize_model
+    from proteus_edge.model.data import crop_table, load_survey
+    from proteus_edge.model.stage1 import load_stage1, read_stage1_config
+    from proteus_edge.model.stage2 import load_stage2, read_stage2_config
+
+    load_start = os.getloadavg()
+    cfg1, cfg2 = read_stage1_config(args.models), read_stage2_config(args.models)
+    size = int(cfg1["input_size"][0])
+    norm = CoordNorm.from_dict(cfg2["coord_norm"])
+    ds = load_survey(args.data)
+    table = crop_table(ds)
+    crops = cached_crops(ds, table, size, args.cache)
+    # The same calibration crops as export (export/main.py step 2).
+    rng = np.random.default_rng(0)
+    train_rows = np.flatnonzero(table.split == "train")
+    cal_rows = np.sort(rng.choice(train_rows, min(args.calib_images, len(train_rows)), replace=False))
+    calib = np.ascontiguousarray(crops[cal_rows].transpose(0, 3, 1, 2), np.float32) / 255.0
+    val_rows = np.flatnonzero(table.split == "val")
+    held = np.sort(np.random.default_rng(1).choice(val_rows, min(args.heldout, len(val_rows)),
+                                                   replace=False))
+    result: dict = {"models": str(args.models), "data": str(args.data), "input": size,
+                    "calibration_images": len(cal_rows), "heldout_crops": len(held),
+                    "n_queries": None, "rounds": args.rounds, "runs_per_round": args.runs,
+                    "settings": {k: SETTINGS[k].to_dict() for k in names}}
+    with tempfile.TemporaryDirectory(prefix="quant-ablation-") as tmp:
+        tmp = Path(tmp)
+        fp32 = ox.export_stage1(load_stage1(args.models), tmp / "stage1.fp32.onnx", (size, size))
+        prep = ox.prepare_for_quantization(fp32, tmp / "stage1.prep.onnx")
+        s2_fp32 = ox.export_stage2(load_stage2(args.models), tmp / "stage2.fp32.onnx",
+                                   int(cfg2["feature_dim"]))
+        runner32 = OnnxStage2Runner(s2_fp32, norm, args.threads)
+
+        paths, calib_s = {"fp32": fp32}, {}
+        for name in progress(names, len(names), "quantizing"):
+            st = SETTINGS[name]
+            # Ranges depend only on the calibration itself (method, bins, symmetry).
+            ckey = f"{st.method}-{st.calib_bins}-{st.percentile}-{st.activation_symmetric}"
+            ranges = tmp / f"ranges-{ckey}.json"
+            if not ranges.is_file():
+                t = time.monotonic()
+                calibrate(prep, calib, st, ranges)
+                calib_s[ckey] = time.monotonic() - t
+            paths[name] = quantize_model(prep, tmp / f"stage1.{name}.onnx", None, st,
+                                         ranges=ranges)
+        result["calibration_s"] = calib_s
+        x = calib[:1]
+        ms = time_models(paths, x, args.rounds, args.runs)
+        result["load_average_during_latency"] = os.getloadavg()
+
+        enc = {name: encode_cached(paths[name], crops, args.threads, f"map, {name}",
+                                   args.cache) for name in ["fp32"] + names}
+        score32 = _xhz_scores(table, *enc["fp32"], runner32)
+        result["n_queries"] = score32["mean_over_decks"]["n"]
+        rows = {}
+        for name in ["fp32"] + names:
+            d, f = enc[name]
+            sc = score32 if name == "fp32" else _xhz_scores(table, d, f, runner32)
+            ch = _change(score32, sc)
+            d32, f32 = enc["fp32"][0][held], enc["fp32"][1][held]
+            fcos = (f[held] * f32).sum(1) / (np.linalg.norm(f[held], axis=1)
+                                             * np.linalg.norm(f32, axis=1))
+            m = sc["mean_over_decks"]
+            rows[name] = {
+                "ms_1t": ms[name], "speedup_1t": ms["fp32"] / ms[name],
+                "mb": paths[name].stat().st_size / 2**20,
+                "r1": m["r1"], "r5": m["r5"], "r1_change": ch["mean_over_decks"]["r1_change"],
+                "r5_change": ch["mean_over_decks"]["r5_change"],
+                "stage2_mean": m["stage2_mean"],
+                "stage2_mean_change_pct": ch["mean_over_decks"]["stage2_mean_change_pct"],
+                "stage2_mean_change_pct_per_deck": {k: v["stage2_mean_change_pct"]
+                                                    for k, v in ch.items()
+                                                    if k != "mean_over_decks"},
+                "r1_change_per_deck": {k: v["r1_change"] for k, v in ch.items()
+                                       if k != "mean_over_decks"},
+                "desc_cos_mean": float((d[held] * d32).sum(1).mean()),
+                "desc_cos_min": float((d[held] * d32).sum(1).min()),
+                "feat_cos_mean": float(fcos.mean())}
+        result["rows"] = rows
+
+        if args.stage2:
+            ok = [n for n in names if rows[n]["r1_change"] >= -1.0]
+            base = args.stage2_base or max(ok or names, key=lambda n: rows[n]["speedup_1t"])
+            dq, fq = enc[base]
+            scoreq = _xhz_scores(table, dq, fq, runner32)
+            cal2 = _stage2_calibration(table, fq, norm)
+            s2 = {"stage1_setting": base}
+            for name, st in STAGE2_SETTINGS.items():
+                st = replace(st, only_prefixes=st.only_prefixes or STAGE2_INT8_PREFIXES)
+                p = quantize_model(s2_fp32, tmp / f"stage2.{name}.onnx", cal2, st)
+                sc = _xhz_scores(table, dq, fq, OnnxStage2Runner(p, norm, args.threads))
+                ch = _change(scoreq, sc)
+                s2[name] = {"settings": st.to_dict(),
+                            "stage2_mean_change_pct": ch["mean_over_decks"]["stage2_mean_change_pct"],
+                            "per_deck": {k: v["stage2_mean_change_pct"] for k, v in ch.items()}}
+            result["stage2_int8"] = s2
+    result["load_average_start"] = load_start
+    result["load_average_end"] = os.getloadavg()
+    print(f"{'setting':24s} {'ms 1t':>7s} {'speedup':>7s} {'R@1':>6s} {'R@5':>6s} "
+          f"{'cos':>7s} {'s2 %':>6s}")
+    for name, r in result["rows"].items():
+        print(f"{name:24s} {r['ms_1t']:7.2f} {r['speedup_1t']:7.2f} {r['r1']:6.1f} {r['r5']:6.1f} "
+              f"{r['desc_cos_mean']:7.4f} {r['stage2_mean_change_pct']:+6.1f}")
+    if "stage2_int8" in result:
+        for name, r in result["stage2_int8"].items():
+            if isinstance(r, dict):
+                print(f"stage-2 int8 {name:18s} mean change {r['stage2_mean_change_pct']:+.2f} %")
+    print(f"load average start {load_start}, end {result['load_average_end']}")
+    write_json(args.json, result)
+    return 0
+
+
+def _stage2_calibration(table, featq, norm) -> dict:
+    """Stage-2 calibration tuples built like export's (export/main.py step 5)."""
+    from proteus_edge.model.train_stage2 import history_rows
+
+    rng = np.random.default_rng(0)
+    p1, p2, p3 = history_rows(table)
+    rows = np.flatnonzero((table.split == "train") & (p1 >= 0) & (p2 >= 0) & (p3 >= 0))
+    rows = np.sort(rng.choice(rows, min(512, len(rows)), replace=False))
+    refs = [p1[rows], p2[rows], p3[rows]]
+    return {"query_feature": featq[rows], "ref_features": np.stack([featq[r] for r in refs], 1),
+            "ref_positions": norm.normalize(np.stack([table.xy[r] for r in refs], 1)),
+            "azimuths": np.repeat(table.yaw[rows][:, None], 4, 1).astype(np.float32)}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

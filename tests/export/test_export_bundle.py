@@ -1,0 +1,61 @@
+"""The whole export on the tiny fixture: the same inputs give the same bundle bytes, and a
+user's stage 1 whose features stage 2 was not trained on is refused."""
+import hashlib
+import warnings
+
+import pytest
+import torch
+from torch import nn
+
+from proteus_edge.errors import UserError
+from proteus_edge.export.bundle import pack_bundle
+from proteus_edge.export.main import export
+
+
+def sha(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_export_is_reproducible(tiny_xhz, tiny_models, tmp_path):
+    hashes, tars = [], []
+    for k in range(2):
+        out = tmp_path / f"run{k}" / "bundle"
+        # Tolerances off: the fixture's models are untrained, only the bytes are judged.
+        export(tiny_models, tiny_xhz, out, "int8", calib_images=16, tol_r1=100, tol_s2_pct=1e9)
+        hashes.append({f: sha(out / f) for f in ("stage1.onnx", "stage2.onnx", "map.npz",
+                                                  "manifest.json")})
+        tars.append(pack_bundle(out, tmp_path / f"run{k}" / "bundle.tar").read_bytes())
+    assert hashes[0] == hashes[1]
+    assert tars[0] == tars[1]
+    # The int8 model really is quantized (not a copy of the fp32 file).
+    import onnx
+    ops = {n.op_type for n in onnx.load(str(tmp_path / "run0" / "bundle" / "stage1.onnx")).graph.node}
+    assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
+
+
+class OtherVPR(nn.Module):
+    """A contract-true stage 1 whose feature is 48 wide (the fixture's stage 2 reads 2560)."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = nn.Conv2d(3, 24, 3, stride=2)
+
+    def forward(self, image):
+        f = self.conv(image).mean(dim=(2, 3))
+        return nn.functional.normalize(f, dim=1), torch.cat([f, f], dim=1)
+
+
+def test_user_stage1_with_other_feature_dim_is_refused(tiny_xhz, tiny_models, tmp_path):
+    path = tmp_path / "user.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(OtherVPR(), (torch.rand(1, 3, 64, 64),), str(path),
+                          input_names=["image"], output_names=["descriptor", "feature"],
+                          dynamic_axes={n: {0: "N"} for n in ("image", "descriptor", "feature")},
+                          opset_version=17, dynamo=False)
+    out = tmp_path / "bundle"
+    with pytest.raises(UserError, match=r"'feature' output has 48 values but the stage 2 .* "
+                                        r"trained on 2560-value features") as err:
+        export(tiny_models, tiny_xhz, out, "int8", calib_images=16, stage1_onnx=path)
+    assert "\n" not in str(err.value)
+    assert not out.exists()

@@ -1,13 +1,15 @@
 """Stage-1 int8 quantization settings side by side: 1-thread latency at batch 1 against fp32
 measured in the same run, descriptor cosine to fp32 on held-out crops, and R@1/R@5 and the
-stage-2 mean change on the paper's test protocol, with the map encoded by each quantized model.
+stage-2 mean change on the paper's test protocol, with the map encoded by each quantized model
+(for the settings in --accuracy; the rest get latency and cosine only, which is cheap).
 
     python bench/quant_ablation.py --models .cache/models-demo-7 --data .cache/vessel-demo-7 \\
         --json bench/results/quant_ablation.json [--settings base,per_tensor,...] [--stage2]
 
 Every setting is calibrated on the same survey crops as `proteus-edge export` (train split,
 rng 0). Calibrations are shared between settings that differ only after calibration (weights,
-reduce_range, excluded nodes). Latency: all models timed in interleaved rounds so they see the
+reduce_range, excluded nodes) and kept under --cache with the map encodings, so a rerun
+recomputes only what changed. Latency: all models timed in interleaved rounds so they see the
 same machine load; the machine's load average is written beside the figures. Accuracy is scored
 by export's own code (model.evaluate.score on the exported arrays, stage 2 fp32 ONNX).
 `--stage2` also quantizes stage 2's visual path for the best stage-1 setting with a few
@@ -117,6 +119,9 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=Path(".cache/vessel-demo-7"))
     ap.add_argument("--settings", default=",".join(SETTINGS),
                     help=f"comma list of {', '.join(SETTINGS)}")
+    ap.add_argument("--accuracy", default=None,
+                    help="comma list of settings whose full map is encoded for R@1/R@5 and the "
+                         "stage-2 change (default: all; the others get latency and cosine)")
     ap.add_argument("--calib-images", type=int, default=256)
     ap.add_argument("--heldout", type=int, default=256, help="val crops for the cosine")
     ap.add_argument("--rounds", type=int, default=10)
@@ -130,7 +135,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     names = [s for s in args.settings.split(",") if s]
-    unknown = [s for s in names if s not in SETTINGS]
+    accuracy = names if args.accuracy is None else [s for s in args.accuracy.split(",") if s]
+    unknown = [s for s in names + accuracy if s not in SETTINGS]
     if unknown:
         sys.exit(f"quant_ablation: unknown settings {unknown}; choose from {list(SETTINGS)}")
 
@@ -171,11 +177,12 @@ def main(argv=None) -> int:
         runner32 = OnnxStage2Runner(s2_fp32, norm, args.threads)
 
         paths, calib_s = {"fp32": fp32}, {}
+        prep_key = hashlib.sha1(prep.read_bytes()).hexdigest()[:12]
         for name in progress(names, len(names), "quantizing"):
             st = SETTINGS[name]
             # Ranges depend only on the calibration itself (method, bins, symmetry).
             ckey = f"{st.method}-{st.calib_bins}-{st.percentile}-{st.activation_symmetric}"
-            ranges = tmp / f"ranges-{ckey}.json"
+            ranges = args.cache / f"ranges-{prep_key}-{len(cal_rows)}-{ckey}.json"
             if not ranges.is_file():
                 t = time.monotonic()
                 calibrate(prep, calib, st, ranges)
@@ -187,22 +194,35 @@ def main(argv=None) -> int:
         ms = time_models(paths, x, args.rounds, args.runs)
         result["load_average_during_latency"] = os.getloadavg()
 
+        full = ["fp32"] + [n for n in names if n in accuracy]
         enc = {name: encode_cached(paths[name], crops, args.threads, f"map, {name}",
-                                   args.cache) for name in ["fp32"] + names}
+                                   args.cache) for name in full}
+        # Settings left out of --accuracy: the cosine on the held-out crops only (cheap).
+        held_enc = {name: enc[name] if name in enc else
+                    encode(paths[name], crops[held], args.threads, f"held-out, {name}")
+                    for name in ["fp32"] + names}
         score32 = _xhz_scores(table, *enc["fp32"], runner32)
         result["n_queries"] = score32["mean_over_decks"]["n"]
         rows = {}
+        d32, f32 = enc["fp32"][0][held], enc["fp32"][1][held]
         for name in ["fp32"] + names:
-            d, f = enc[name]
-            sc = score32 if name == "fp32" else _xhz_scores(table, d, f, runner32)
-            ch = _change(score32, sc)
-            d32, f32 = enc["fp32"][0][held], enc["fp32"][1][held]
-            fcos = (f[held] * f32).sum(1) / (np.linalg.norm(f[held], axis=1)
-                                             * np.linalg.norm(f32, axis=1))
-            m = sc["mean_over_decks"]
+            hd, hf = held_enc[name]
+            if name in enc:
+                hd, hf = hd[held], hf[held]
+            fcos = (hf * f32).sum(1) / (np.linalg.norm(hf, axis=1) * np.linalg.norm(f32, axis=1))
             rows[name] = {
                 "ms_1t": ms[name], "speedup_1t": ms["fp32"] / ms[name],
                 "mb": paths[name].stat().st_size / 2**20,
+                "desc_cos_mean": float((hd * d32).sum(1).mean()),
+                "desc_cos_min": float((hd * d32).sum(1).min()),
+                "feat_cos_mean": float(fcos.mean())}
+            if name not in enc:
+                continue
+            d, f = enc[name]
+            sc = score32 if name == "fp32" else _xhz_scores(table, d, f, runner32)
+            ch = _change(score32, sc)
+            m = sc["mean_over_decks"]
+            rows[name] |= {
                 "r1": m["r1"], "r5": m["r5"], "r1_change": ch["mean_over_decks"]["r1_change"],
                 "r5_change": ch["mean_over_decks"]["r5_change"],
                 "stage2_mean": m["stage2_mean"],
@@ -211,14 +231,11 @@ def main(argv=None) -> int:
                                                     for k, v in ch.items()
                                                     if k != "mean_over_decks"},
                 "r1_change_per_deck": {k: v["r1_change"] for k, v in ch.items()
-                                       if k != "mean_over_decks"},
-                "desc_cos_mean": float((d[held] * d32).sum(1).mean()),
-                "desc_cos_min": float((d[held] * d32).sum(1).min()),
-                "feat_cos_mean": float(fcos.mean())}
+                                       if k != "mean_over_decks"}}
         result["rows"] = rows
 
         if args.stage2:
-            ok = [n for n in names if rows[n]["r1_change"] >= -1.0]
+            ok = [n for n in names if rows[n].get("r1_change", -99) >= -1.0]
             base = args.stage2_base or max(ok or names, key=lambda n: rows[n]["speedup_1t"])
             dq, fq = enc[base]
             scoreq = _xhz_scores(table, dq, fq, runner32)
@@ -238,8 +255,10 @@ def main(argv=None) -> int:
     print(f"{'setting':24s} {'ms 1t':>7s} {'speedup':>7s} {'R@1':>6s} {'R@5':>6s} "
           f"{'cos':>7s} {'s2 %':>6s}")
     for name, r in result["rows"].items():
-        print(f"{name:24s} {r['ms_1t']:7.2f} {r['speedup_1t']:7.2f} {r['r1']:6.1f} {r['r5']:6.1f} "
-              f"{r['desc_cos_mean']:7.4f} {r['stage2_mean_change_pct']:+6.1f}")
+        acc = (f"{r['r1']:6.1f} {r['r5']:6.1f}" if "r1" in r else f"{'-':>6s} {'-':>6s}")
+        s2 = f"{r['stage2_mean_change_pct']:+6.1f}" if "r1" in r else f"{'-':>6s}"
+        print(f"{name:24s} {r['ms_1t']:7.2f} {r['speedup_1t']:7.2f} {acc} "
+              f"{r['desc_cos_mean']:7.4f} {s2}")
     if "stage2_int8" in result:
         for name, r in result["stage2_int8"].items():
             if isinstance(r, dict):

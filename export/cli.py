@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import sys
 import tarfile
+from dataclasses import replace
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -21,8 +22,15 @@ def register(sub) -> None:
     e.add_argument("--precision", default="int8", choices=["int8", "fp16", "fp32"])
     e.add_argument("--calib-images", type=int, default=256,
                    help="survey crops for int8 calibration (default 256)")
-    e.add_argument("--quant-method", default="minmax", choices=["minmax", "entropy", "percentile"])
+    from proteus_edge.export.quantize import METHODS, QuantSettings
+
+    q = QuantSettings()   # the measured defaults (see export/quantize.py)
+    e.add_argument("--quant-method", default=q.method, choices=list(METHODS),
+                   help=f"int8 calibration (default {q.method})")
     e.add_argument("--per-tensor", action="store_true", help="per-tensor weights (default per-channel)")
+    e.add_argument("--float-first-convs", type=int, default=q.float_first_convs, metavar="N",
+                   help=f"keep the first N convolutions (the stem) in float (default "
+                        f"{q.float_first_convs})")
     e.add_argument("--reduce-range", action="store_true",
                    help="7-bit weights, for x86 CPUs without VNNI")
     e.add_argument("--exclude-op", action="append", default=[], metavar="OP",
@@ -82,8 +90,9 @@ def run_export(args) -> int:
     from proteus_edge.export.main import ExportToleranceError, export
     from proteus_edge.export.quantize import QuantSettings
 
-    quant = QuantSettings(args.quant_method, not args.per_tensor, args.reduce_range,
-                          exclude_op_types=tuple(args.exclude_op))
+    quant = replace(QuantSettings(), method=args.quant_method, per_channel=not args.per_tensor,
+                    reduce_range=args.reduce_range, exclude_op_types=tuple(args.exclude_op),
+                    float_first_convs=args.float_first_convs)
     try:
         report = export(args.models, args.data, args.out, args.precision, args.calib_images,
                         args.sign, args.stage1_onnx, quant, args.tol_r1, args.tol_stage2,

@@ -227,7 +227,8 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
             # Only the visual path (phi, attention, f_att MLP): 8-bit steps on positions or
             # pair descriptors would be decimetres to metres on a ship-sized normalization.
             s2_int8 = quantize_model(s2_fp32, work / "stage2.int8.onnx", cal2, replace(
-                quant, method="minmax", only_prefixes=STAGE2_INT8_PREFIXES))
+                quant, method="minmax", only_prefixes=STAGE2_INT8_PREFIXES, exclude=(),
+                float_first_convs=0))
             score_s2q = _xhz_scores(table, descq, featq, OnnxStage2Runner(s2_int8, norm, threads))
             loss = 100 * (score_s2q["mean_over_decks"]["stage2_mean"]
                           / scoreq["mean_over_decks"]["stage2_mean"] - 1)

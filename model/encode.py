@@ -2,9 +2,9 @@
 
 Stage 1 is split at a block boundary: `frozen(x)` (stem + early blocks, never trained) and
 `tail(a)` (the last blocks + heads, trained in `tra` mode). Frozen activations of every crop are
-computed once and cached (float16) under the cache folder, keyed by the dataset's labels, the
-backbone weights and the split point, so fine-tuning epochs, stage-2 features and evaluation run
-only the cheap tail. `descriptors_features(...)` from the cache equals the full module's forward
+computed once (on ONNX Runtime, model/frozen_onnx.py) and cached (float16) under the cache
+folder, keyed by the dataset's labels and a digest of the frozen weights and split point, so
+fine-tuning epochs, stage-2 features and evaluation run only the cheap tail. `descriptors_features(...)` from the cache equals the full module's forward
 on the same images (tested), so results do not depend on whether the cache was used.
 """
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from torch import nn
 from proteus_edge.calib.equirect import CropSpec
 from proteus_edge.model.crops_torch import augment, crop_batch
 from proteus_edge.model.data import CropTable, load_pano, load_view, to_tensor
+from proteus_edge.model.frozen_onnx import FrozenRunner, frozen_digest
 from proteus_edge.model.stage1 import Stage1Model
 from proteus_edge.report import progress
 
@@ -65,33 +67,53 @@ def _dataset_key(table: CropTable, ds) -> str:
     return h.hexdigest()[:16]
 
 
+def activations_key(split: SplitStage1, ds, table: CropTable, size: int, augmented: bool,
+                    seed: int, yaw_jitter: float) -> str:
+    """Cache key: which crops (dataset + rows), what the frozen part computes (its weights
+    digest, split point, normalization), input size and the augmentation. Not the backend:
+    torch and ONNX Runtime give the same float16 activations."""
+    return hashlib.sha1(json.dumps([_dataset_key(table, ds), frozen_digest(split), size,
+                                    augmented, seed, yaw_jitter]).encode()).hexdigest()[:20]
+
+
 def cached_activations(split: SplitStage1, ds, table: CropTable, size: int,
                        cache_dir: str | Path | None = DEFAULT_CACHE, augmented: bool = False,
                        seed: int = 0, batch: int = 32, yaw_jitter: float = 10.0,
-                       description: str = "") -> torch.Tensor:
+                       description: str = "", backend: str = "auto", log=print) -> torch.Tensor:
     """Frozen activations (float16) of every row of `table`. `augmented`: the crop is cut from
-    the panorama at a jittered yaw (kornia remap, calib/ maps) and photometrically augmented."""
+    the panorama at a jittered yaw (kornia remap, calib/ maps) and photometrically augmented.
+    The frozen part runs on ONNX Runtime (model/frozen_onnx.py; `backend="torch"` forces torch)
+    while a second thread decodes (and augments) the next batch."""
     path = None
     if cache_dir is not None:
-        key = hashlib.sha1(json.dumps([_dataset_key(table, ds), split.tag(),
-                                       split.model.backbone.weights_source, size,
-                                       augmented, seed, yaw_jitter]).encode()).hexdigest()[:20]
+        key = activations_key(split, ds, table, size, augmented, seed, yaw_jitter)
         path = Path(cache_dir) / f"acts-{key}.pt"
         if path.is_file():
             return torch.load(path, map_location="cpu", weights_only=True)
+    runner = FrozenRunner(split, size, cache_dir, backend=backend, log=log)
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
-    chunks = []
-    starts = range(0, len(table), batch)
-    desc = description or ("caching augmented activations" if augmented else "caching activations")
-    for s in progress(starts, total=len(starts), description=desc):
+
+    def images(s: int) -> torch.Tensor:   # batches are made in order: same RNG draws as before
         views = table.views[s:s + batch]
         if augmented:
-            images = augmented_crops(ds, views, size, rng, yaw_jitter)
-        else:
-            images = to_tensor([load_view(ds, v, size) for v in views])
-        chunks.append(split.frozen_acts(images).half())
-    acts = torch.cat(chunks)
+            return augmented_crops(ds, views, size, rng, yaw_jitter)
+        return to_tensor([load_view(ds, v, size) for v in views])
+
+    starts = list(range(0, len(table), batch))
+    acts = None
+    desc = description or ("caching augmented activations" if augmented else "caching activations")
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = pool.submit(images, starts[0]) if starts else None
+        for i, s in enumerate(progress(starts, total=len(starts), description=desc)):
+            x = pending.result()
+            pending = pool.submit(images, starts[i + 1]) if i + 1 < len(starts) else None
+            a = runner(x).half()
+            if acts is None:        # one preallocated tensor: no second copy for a final cat
+                acts = torch.empty((len(table),) + tuple(a.shape[1:]), dtype=torch.float16)
+            acts[s:s + len(a)] = a
+    if acts is None:
+        raise ValueError("cached_activations: empty table")
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
@@ -105,7 +127,10 @@ def augmented_crops(ds, views, size: int, rng: np.random.Generator, yaw_jitter: 
     if all(p is not None for p in panos) and len({p.shape for p in panos}) == 1:
         specs = [CropSpec(float(v.yaw + rng.uniform(-yaw_jitter, yaw_jitter)), 0.0, 120.0,
                           size, size) for v in views]
-        images = crop_batch(to_tensor(panos), specs)
+        # 0..255 floats straight from uint8, scaled after the crop (bilinear weights commute
+        # with the scale): one pass over the big panorama tensor instead of three.
+        pano255 = torch.from_numpy(np.stack(panos)).permute(0, 3, 1, 2).float()
+        images = crop_batch(pano255, specs).div_(255.0)
     else:   # crops only (e.g. a dataset without panoramas)
         images = to_tensor([load_view(ds, v, size) for v in views])
     return augment(images)

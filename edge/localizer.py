@@ -3,19 +3,20 @@
 Per frame: query crop in the map's geometry (a panorama: the crop at the mount yaw through the
 cached remap tables; a perspective camera: its precomputed undistort-and-reproject tables) ->
 stage 1 (descriptor + feature, one pass) -> exact top-K cosine search (one matrix-vector product
-against the precomputed float32 map matrix) -> deck decision with hysteresis -> stage 2 with the
-rolling two-frame history (features, *estimated* positions, azimuths) -> confidence and status.
+against the precomputed float32 map matrix) -> the tracker (edge/tracker.py: deck with hysteresis,
+reference re-ranked by the track, history kept honest) -> stage 2 with the rolling two-frame
+history (features, *estimated* positions, azimuths) -> confidence and status.
 
 Stage-2 inputs, in the paper's order: reference 1 is the retrieved map crop, references 2 and 3
 are the previous frame and the one before it:
     ref_features  [1,3,F] = [map feature, feature(t-1), feature(t-2)]
     ref_positions [1,3,2] = [map position, estimate(t-1), estimate(t-2)]   (normalized)
     azimuths      [1,4]   = [y_q, y_r1 (map crop yaw), y(t-1), y(t-2)]     (degrees)
-Before the history holds two frames the output is the stage-1 (retrieved) position, 'coarse'.
+Before the track holds two frames the output is the stage-1 (retrieved) position, 'coarse'; a
+frame that disagrees with the track is at best 'coarse'.
 """
 from __future__ import annotations
 
-import collections
 import logging
 import math
 import time
@@ -26,6 +27,7 @@ import numpy as np
 from proteus_edge.calib.equirect import CropSpec, crop_maps
 from proteus_edge.edge.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUTS, STAGE2_OUTPUT,
                                       Bundle)
+from proteus_edge.edge.tracker import DeckVote, Tracker, TrackerConfig  # noqa: F401 (re-export)
 from proteus_edge.errors import UserError
 
 log = logging.getLogger("proteus_edge.edge.localizer")
@@ -67,11 +69,21 @@ def limit_blas_threads(n: int) -> bool:
 class LocalizerConfig:
     top_k: int = 5
     deck_switch_frames: int = 3     # consecutive frames voting for another deck before it flips
+    # the tracker's rules (edge/tracker.py, where the defaults are explained)
+    gate_m: float = TrackerConfig.gate_m
+    sim_slack: float = TrackerConfig.sim_slack
+    reset_frames: int = TrackerConfig.reset_frames
+    rerank: bool = TrackerConfig.rerank
+    hold_deck: bool = TrackerConfig.hold_deck
     place_radius_m: float = 3.0     # references closer than this to the top-1 are "the same place"
     margin_full: float = 0.05       # similarity margin at which the confidence saturates
     min_similarity: float = 0.2     # chosen reference's cosine below this: lost
     lost_confidence: float = 0.05   # confidence below this: lost (strongly contradicted)
     ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
+
+    def tracker(self) -> TrackerConfig:
+        return TrackerConfig(self.deck_switch_frames, self.gate_m, self.sim_slack,
+                             self.reset_frames, self.rerank, self.hold_deck)
 
 
 @dataclass
@@ -91,38 +103,6 @@ class Estimate:
     deck_switched: bool = False
     stage2_ran: bool = False
     latency_ms: dict = field(default_factory=dict)
-
-
-class DeckVote:
-    """The deck changes only after `switch_frames` consecutive frames vote for the same other
-    deck; one odd frame does not flip it."""
-
-    def __init__(self, switch_frames: int = 3):
-        self.switch_frames = max(1, int(switch_frames))
-        self.current: int | None = None
-        self._candidate: int | None = None
-        self._count = 0
-
-    def update(self, vote: int) -> tuple[int, bool]:
-        """Feed this frame's vote; returns (decided deck, switched now)."""
-        if self.current is None:
-            self.current = vote
-            return vote, False
-        if vote == self.current:
-            self._candidate, self._count = None, 0
-            return self.current, False
-        if vote == self._candidate:
-            self._count += 1
-        else:
-            self._candidate, self._count = vote, 1
-        if self._count >= self.switch_frames:
-            self.current, self._candidate, self._count = vote, None, 0
-            return self.current, True
-        return self.current, False
-
-    def hint(self, deck: int | None) -> None:
-        """A deck given from outside (controller's deck hint): taken at once."""
-        self.current, self._candidate, self._count = deck, None, 0
 
 
 class Localizer:
@@ -177,8 +157,7 @@ class Localizer:
         self._rf = np.empty((1, 3, f), np.float32)
         self._rp = np.empty((1, 3, 2), np.float32)
         self._az = np.empty((1, 4), np.float32)
-        self.history: collections.deque = collections.deque(maxlen=2)
-        self.deck_vote = DeckVote(self.config.deck_switch_frames)
+        self.tracker = Tracker(self.positions, self.deck_index, self.config.tracker())
         self._warm_up()
 
     # ------------------------------------------------------------------ loading
@@ -285,12 +264,15 @@ class Localizer:
             raise UserError(f"{where}: stage2 position is {list(out.shape)}, expected [N, 2]")
 
     # ------------------------------------------------------------------ per frame
+    @property
+    def history(self):
+        return self.tracker.history
+
     def reset(self) -> None:
-        self.history.clear()
+        self.tracker.reset()
 
     def deck_hint(self, deck_index: int | None) -> None:
-        self.deck_vote.hint(deck_index)
-        self.history.clear()
+        self.tracker.hint(deck_index)
 
     def make_query(self, frame) -> tuple[np.ndarray, float]:
         """The frame in the map's crop geometry (into a reused buffer) and its azimuth."""
@@ -356,15 +338,13 @@ class Localizer:
         top_sims = self._sims[top]
         t3 = time.perf_counter()
 
-        # Deck: the top-1 votes; the decided deck picks the best reference on it.
-        deck, switched = self.deck_vote.update(int(self.deck_index[top[0]]))
-        if switched:
-            self.history.clear()        # the history's positions belong to the other deck
-        on_deck = top[self.deck_index[top] == deck]
-        ref = int(on_deck[0]) if len(on_deck) else int(top[0])
+        # The tracker decides the deck, picks the reference (re-ranked by the track) and hands
+        # out the history stage 2 may use (edge/tracker.py).
+        sel = self.tracker.select(top, top_sims)
+        deck, switched, ref = sel.deck, sel.deck_switched, sel.ref
         sim = float(self._sims[ref])
         # No reference of the held deck in the top-K: this frame contradicts the deck outright.
-        confidence = self._confidence(ref, top, top_sims) if len(on_deck) else 0.0
+        confidence = self._confidence(ref, top, top_sims) if sel.on_deck else 0.0
         coarse = self.positions[ref]
 
         status = "coarse"
@@ -372,31 +352,30 @@ class Localizer:
         stage2_ms = None
         if sim < cfg.min_similarity or confidence < cfg.lost_confidence:
             status = "lost"
-        elif len(self.history) == 2:
+        elif sel.history is not None:
             t_s2 = time.perf_counter()
             self._qf[0] = feat[0]
             self._rf[0, 0] = self.features[ref]
             self._rp[0, 0] = self.positions_norm[ref]
             self._az[0, 0] = azimuth
             self._az[0, 1] = self.yaw[ref]
-            for slot, (h_feat, h_pos, h_az) in zip((1, 2), reversed(self.history)):
+            for slot, (h_feat, h_pos, h_az) in zip((1, 2), sel.history):
                 self._rf[0, slot] = h_feat
-                self._rp[0, slot] = h_pos
+                self._rp[0, slot] = self.norm.normalize(h_pos)
                 self._az[0, slot + 1] = h_az
             out = self._run_stage2()[0]
             stage2_ms = (time.perf_counter() - t_s2) * 1e3
             if np.all(np.isfinite(out)):
                 position = self.norm.denormalize(out.astype(np.float64))
                 if self.calibrated is not None:
-                    confidence = self._calibrated_confidence(ref, top_sims, position)
-                status = "ok" if confidence >= cfg.ok_confidence else "coarse"
+                    confidence = self._calibrated_confidence(ref, top_sims, position,
+                                                             sel.history)
+                # a frame that disagrees with the track is never "ok", whatever the model says
+                status = "ok" if sel.consistent and confidence >= cfg.ok_confidence else "coarse"
         t4 = time.perf_counter()
 
-        if status == "lost":
-            self.history.clear()          # the history must hold trusted estimates
-        else:
-            self.history.append((feat[0].copy(),
-                                 self.norm.normalize(position).astype(np.float32), azimuth))
+        # lost: the history must hold trusted estimates, so the track restarts
+        self.tracker.update(feat[0], position, azimuth, keep=status != "lost")
         return Estimate(
             x=float(position[0]), y=float(position[1]), deck=self._deck_names.get(deck),
             deck_index=deck, status=status, confidence=confidence,
@@ -424,12 +403,12 @@ class Localizer:
         return float(np.clip(0.5 + 0.5 * margin / cfg.margin_full, 0.0, 1.0) *
                      np.clip(self._sims[ref], 0.0, 1.0))
 
-    def _calibrated_confidence(self, ref: int, top_sims: np.ndarray, position) -> float:
+    def _calibrated_confidence(self, ref: int, top_sims: np.ndarray, position, history) -> float:
         """P(error <= threshold) from the logistic model of model/confidence.py, on the cues
         it was fitted with: top-1 similarity, top-1 - top-2 margin, log distance of r1 to the
         history centroid, log distance of the estimate to p_init, max similarity weight."""
         m = self.calibrated
-        hist = self.norm.denormalize(np.array([h[1] for h in self.history], np.float64))
+        hist = np.array([h[1] for h in history], np.float64)
         p_init = self.norm.denormalize(self._stage2_extra["p_init"][0].astype(np.float64))
         w_max = float(np.max(self._stage2_extra["weights"][0]))
         margin = float(top_sims[0] - top_sims[1]) if len(top_sims) > 1 else 0.0

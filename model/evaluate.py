@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from proteus_edge.calib.ship import CoordNorm
+from proteus_edge.edge.tracker import Tracker
 from proteus_edge.errors import UserError
 from proteus_edge.model import confidence, metrics
 from proteus_edge.model.data import crop_table, load_survey, run_roots
@@ -43,6 +44,13 @@ class Stage2Runner:
         self.cfg = read_stage2_config(models_dir)
         self.norm = CoordNorm.from_dict(self.cfg["coord_norm"])
 
+    @classmethod
+    def from_model(cls, model, norm: CoordNorm) -> "Stage2Runner":
+        """A model still in training (the closed-loop validation of train_stage2)."""
+        runner = cls.__new__(cls)
+        runner.model, runner.norm, runner.cfg = model, norm, {}
+        return runner
+
     @torch.no_grad()
     def __call__(self, fq, fr, pr_m, az, batch: int = 512):
         pos, pin, ws = [], [], []
@@ -56,31 +64,61 @@ class Stage2Runner:
                 self.norm.denormalize(np.concatenate(pin)), np.concatenate(ws))
 
 
+def closed_loop_val_error(model, norm, table, desc, feats) -> float:
+    """Mean stage-2 error of the val split walked in closed loop (the device's setting)."""
+    Q = survey_queries(table, desc, feats, "val")
+    if not len(Q["q"]):
+        return float("nan")
+    model.eval()
+    summary, _ = score("closed-loop", table, feats, Stage2Runner.from_model(model, norm), Q)
+    return float(summary["mean_over_decks"]["stage2_mean"])
+
+
 def _errors(est: dict[str, np.ndarray], gt: np.ndarray) -> dict[str, np.ndarray]:
     return {k: np.linalg.norm(v - gt, axis=1) for k, v in est.items()}
 
 
-def closed_loop(runner: Stage2Runner, q_feat, seq, order, top1_xy, top1_feat, top1_yaw, q_yaw):
-    """Walk every sequence in order with the system's own estimates as history."""
+def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db_feat, db_yaw,
+                tracker_config=None):
+    """Walk every sequence in order as the device does: edge.tracker picks the reference and
+    keeps the history (the system's own estimates); sequences step in lockstep so stage 2 runs
+    batched. Before a track holds two estimates the output is the reference's position (coarse).
+    """
     n = len(q_feat)
-    est, pinit, extrap = top1_xy.copy(), top1_xy.copy(), top1_xy.copy()
-    coarse = np.ones(n, bool)
-    hist = np.stack([top1_xy, top1_xy], 1)
+    est = db_xy[top[:, 0]].copy()
+    pinit, extrap, r1_xy = est.copy(), est.copy(), est.copy()
+    coarse, consistent = np.ones(n, bool), np.zeros(n, bool)
+    deck = db_deck[top[:, 0]].copy()
+    hist = np.stack([est, est], 1)
     wts = np.full((n, 3), 1.0)
     seqs = [np.flatnonzero(seq == s)[np.argsort(order[seq == s], kind="stable")]
             for s in np.unique(seq)]
-    for t in range(2, max(len(s) for s in seqs)):
-        idx = np.array([s[t] for s in seqs if len(s) > t])
-        h1 = np.array([s[t - 1] for s in seqs if len(s) > t])
-        h2 = np.array([s[t - 2] for s in seqs if len(s) > t])
-        fr = np.stack([top1_feat[idx], q_feat[h1], q_feat[h2]], 1)
-        pr = np.stack([top1_xy[idx], est[h1], est[h2]], 1)
-        az = np.stack([q_yaw[idx], top1_yaw[idx], q_yaw[h1], q_yaw[h2]], 1)
-        pos, pin, w = runner(q_feat[idx], fr, pr, az)
-        est[idx], pinit[idx], extrap[idx] = pos, pin, 2 * est[h1] - est[h2]
-        wts[idx], hist[idx] = w, pr[:, 1:]
-        coarse[idx] = False
-    return est, pinit, extrap, coarse, wts, hist
+    trackers = [Tracker(db_xy, db_deck, tracker_config) for _ in seqs]
+    for t in range(max(len(s) for s in seqs)):
+        live = [(s[t], tr) for s, tr in zip(seqs, trackers) if len(s) > t]
+        run = []
+        for i, tr in live:
+            sel = tr.select(top[i], sims[i])
+            est[i] = pinit[i] = extrap[i] = r1_xy[i] = db_xy[sel.ref]
+            consistent[i], deck[i] = sel.consistent, sel.deck
+            if sel.history is not None:
+                run.append((i, tr, sel))
+        if run:
+            idx = np.array([i for i, _, _ in run])
+            refs = np.array([sel.ref for _, _, sel in run])
+            h = [sel.history for _, _, sel in run]
+            fr = np.stack([np.stack([db_feat[r], a[0][0], a[1][0]]) for r, a in zip(refs, h)])
+            pr = np.stack([np.stack([db_xy[r], a[0][1], a[1][1]]) for r, a in zip(refs, h)])
+            az = np.array([[q_yaw[i], db_yaw[r], a[0][2], a[1][2]]
+                           for i, r, a in zip(idx, refs, h)], np.float32)
+            pos, pin, w = runner(q_feat[idx], fr, pr, az)
+            est[idx], pinit[idx], wts[idx], hist[idx] = pos, pin, w, pr[:, 1:]
+            extrap[idx] = 2 * pr[:, 1] - pr[:, 2]
+            coarse[idx] = False
+        for i, tr in live:
+            tr.update(q_feat[i], est[i], float(q_yaw[i]))
+    return {"est": est, "pinit": pinit, "extrap": extrap, "coarse": coarse, "wts": wts,
+            "hist": hist, "consistent": consistent, "r1_xy": r1_xy, "deck": deck}
 
 
 def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
@@ -111,6 +149,7 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
             parts.append((name, rtable, rdesc, rfeat))
         queries = {
             "q": None, "db_xy": table.xy, "db_feat": feats, "db_yaw": table.yaw, "db_desc": desc,
+            "db_deck": table.deck,
             "q_xy": np.concatenate([p[1].xy for p in parts]),
             "q_feat": np.concatenate([p[3] for p in parts]),
             "q_desc": np.concatenate([p[2] for p in parts]),
@@ -121,7 +160,7 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
         out["runs"] = list(runs)
     summary, per = score(protocol, table, feats, runner, queries)
     out |= summary
-    x = confidence.cues(per["sims"], per["stage1_xy"], per["hist"], per["est"], per["pinit"],
+    x = confidence.cues(per["sims"], per["r1_xy"], per["hist"], per["est"], per["pinit"],
                         per["wts"])
     conf_model = confidence.load(models_dir)
     if conf_model is not None:
@@ -147,10 +186,11 @@ def survey_queries(table, desc, feats, split: str = "test") -> dict:
     return {"q": q, "q_xy": table.xy[q], "q_feat": feats[q], "q_deck": table.deck[q],
             "q_yaw": table.yaw[q], "q_desc": desc[q], "seq": table.scene[q],
             "order": table.index[q], "db_xy": table.xy[db], "db_feat": feats[db],
-            "db_yaw": table.yaw[db], "db_desc": desc[db]}
+            "db_yaw": table.yaw[db], "db_deck": table.deck[db], "db_desc": desc[db]}
 
 
-def score(protocol: str, table, feats, runner, Q: dict) -> tuple[dict, dict]:
+def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None
+          ) -> tuple[dict, dict]:
     """Retrieval, stage 2 and the baselines on precomputed arrays (torch models or the exported
     ONNX ones alike): `runner(fq, fr, pr_m, az) -> (pos, p_init, weights)` in metres.
     Returns the per-deck summary and the per-query arrays."""
@@ -174,17 +214,22 @@ def score(protocol: str, table, feats, runner, Q: dict) -> tuple[dict, dict]:
         est[ok], pinit[ok], wts[ok] = runner(q_feat[ok], fr, pr, az)
         hist[ok] = pr[:, 1:]
         extrap[ok] = 2 * table.xy[h1[ok]] - table.xy[h2[ok]]
-        coarse = ~ok
+        coarse, consistent, r1_xy = ~ok, ok, stage1_xy
     else:
-        est, pinit, extrap, coarse, wts, hist = closed_loop(runner, q_feat, seq, order, stage1_xy,
-                                                            db_feat[t1], db_yaw[t1], q_yaw)
+        cl = closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, Q["db_deck"],
+                         db_feat, db_yaw, tracker_config)
+        est, pinit, extrap, coarse, wts, hist, consistent, r1_xy = (
+            cl[k] for k in ("est", "pinit", "extrap", "coarse", "wts", "hist", "consistent",
+                            "r1_xy"))
     errs = _errors({"stage1": stage1_xy, "stage2": est, "extrap": extrap, "pinit": pinit}, q_xy)
     summary = metrics.summarize(q_deck, hit1, hit5, errs)
     summary["n_coarse"] = int(coarse.sum())
+    summary["n_confirmed"] = int((consistent & ~coarse).sum())   # stage 2 on an agreeing track
     if protocol != "xhz":
+        summary["deck_right"] = round(100.0 * float((cl["deck"] == q_deck).mean()), 2)
         summary["over_time"] = {k: metrics.quarter_errors(order, seq, errs[k]) for k in errs}
     per = {"deck": q_deck, "seq": seq, "order": order, "err": errs, "sims": sims, "hit1": hit1,
-           "coarse": coarse, "stage1_xy": stage1_xy, "hist": hist, "est": est, "pinit": pinit,
+           "coarse": coarse, "r1_xy": r1_xy, "hist": hist, "est": est, "pinit": pinit,
            "wts": wts}
     return summary, per
 

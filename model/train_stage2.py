@@ -9,10 +9,13 @@ Tuple roles (matching inference, where r1 is retrieved and r2, r3 are the two pr
       "retrieval"  drawn from the real stage-1 top-K of the query crop over the survey's train
                    crops (the query crop itself excluded), wrong ones included (beyond paper)
       "mixed"      either, 50/50 per sample
-History noise (beyond paper, `history_noise` metres): Gaussian noise on p_r2, p_r3, because on
-the device those are the system's own estimates, not ground truth.
-The best epoch is chosen by the stage-2 mean error on val tuples built as in evaluation
-(yaw-0 val queries, r1 = stage-1 top-1 over the survey minus the query crop).
+History noise (beyond paper, `history_noise` metres): p_r2, p_r3 moved by a common Gaussian offset
+plus jitter, scaled per tuple up to `history_noise`, because on the device those are the
+system's own estimates, not ground truth.
+The best epoch is chosen by the stage-2 mean error on the val split walked in closed loop, as the
+device runs (`select_on`, default "closed-loop"), or on val tuples with the paper's true history
+("true-history": yaw-0 val queries, r1 = stage-1 top-1 over the survey minus the query crop);
+both are reported per epoch.
 """
 from __future__ import annotations
 
@@ -33,6 +36,9 @@ STAGE2_DEFAULTS = {
     "min_lr": 1e-7, "dim": 768, "heads": 8, "tau": 10.0, "ablate": None,
     "lambda_abs": 1.0, "lambda_geo": 0.2, "lambda_cons": 0.3, "rho": 0.1,
     "r1_source": "retrieval", "topk": 5, "history_noise": 0.0, "seed": 0,
+    # the best epoch by the val split walked as on the device ("closed-loop") or with the
+    # paper's true history ("true-history")
+    "select_on": "closed-loop",
     # CPU default: an epoch is a random subset of this many tuples (bounded time on 2 cores);
     # None = every tuple every epoch, as the paper.
     "tuples_per_epoch": 1600,
@@ -94,7 +100,13 @@ def make_batch(table, feats, norm, q, r1, r2, r3, noise_m=0.0, rng=None):
     xy = table.xy
     hist = np.stack([xy[r2], xy[r3]], axis=1)
     if noise_m > 0:
-        hist = hist + rng.normal(0, noise_m, hist.shape)
+        # A closed-loop history is the system's own estimates: off by a common offset that
+        # varies slowly (both frames alike), plus a little jitter. Each tuple draws its own
+        # scale in [0, noise_m], so clean and badly-off histories are both seen.
+        scale = rng.uniform(0, noise_m, (len(hist), 1, 1))
+        offset = rng.normal(0, 1, (len(hist), 1, 2))
+        jitter = rng.normal(0, 0.25, hist.shape)
+        hist = hist + scale * (offset + jitter)
     pos = np.concatenate([xy[r1][:, None], hist], axis=1)
     az = np.stack([table.yaw[q], table.yaw[r1], table.yaw[r2], table.yaw[r3]], 1)
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)
@@ -148,7 +160,8 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
         return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * prog))
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
-    report = {"cfg": cfg, "tuples": len(sampler), "loss_by_epoch": [], "val_mean_m_by_epoch": []}
+    report = {"cfg": cfg, "tuples": len(sampler), "loss_by_epoch": [], "val_mean_m_by_epoch": [],
+              "val_true_history_mean_m_by_epoch": []}
     best = (float("inf"), None, 0)
     t0 = time.time()
     for epoch in range(1, cfg["epochs"] + 1):
@@ -175,11 +188,16 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
             q, r1, r2, r3 = val
             err = np.linalg.norm(predict(model, table, feats, norm, q, r1, r2, r3)
                                  - table.xy[q], axis=1)
-            v = float(err.mean())
+            v = v_true = float(err.mean())
+            if cfg["select_on"] == "closed-loop":
+                from proteus_edge.model.evaluate import closed_loop_val_error
+                v = closed_loop_val_error(model, norm, table, desc, feats)
+            report["val_true_history_mean_m_by_epoch"].append(v_true)
         else:
-            v = report["loss_by_epoch"][-1]
+            v = v_true = report["loss_by_epoch"][-1]
         report["val_mean_m_by_epoch"].append(v)
-        log(f"stage 2 epoch {epoch}: loss {report['loss_by_epoch'][-1]:.4f}, val mean {v:.3f} m")
+        log(f"stage 2 epoch {epoch}: loss {report['loss_by_epoch'][-1]:.4f}, val mean {v:.3f} m "
+            f"({cfg['select_on']}; true history {v_true:.3f} m)")
         if v <= best[0]:
             best = (v, {k: t.clone() for k, t in model.state_dict().items()}, epoch)
     model.load_state_dict(best[1])

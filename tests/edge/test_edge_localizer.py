@@ -15,8 +15,9 @@ from proteus_edge.edge.sources import Frame
 from proteus_edge.errors import UserError
 
 N_L2, N_L3 = 8, 3
-POSITIONS = [(5.0 * i, 25.0 + 2.0 * i) for i in range(N_L2)] + \
-            [(10.0 + 5.0 * i, 75.0) for i in range(N_L3)]
+# a walk: consecutive places ~1 m apart, so the tracker (gate 3 m) accepts them as one track
+POSITIONS = [(1.0 * i, 25.0 + 0.4 * i) for i in range(N_L2)] + \
+            [(10.0 + 1.0 * i, 75.0) for i in range(N_L3)]
 DECKS = ["L2"] * N_L2 + ["L3"] * N_L3
 
 

@@ -74,7 +74,11 @@ def test_eval_protocols(trained, protocol):
         assert r["mean_over_decks"]["extrap_mean"] < 0.05
         assert r["n_coarse"] == 0
     else:
-        assert r["n_coarse"] == 2 * 4                    # two coarse frames per sequence
+        # at least two coarse frames per sequence (more where the tracker restarts), and stage 2
+        # ran on the rest
+        n = sum(e["n"] for e in r["decks"].values())
+        assert 2 * 4 <= r["n_coarse"] < n
+        assert 0 <= r["n_confirmed"] <= n - r["n_coarse"]
         assert set(r["over_time"]["stage2"]) >= {"first_quarter_mean", "last_quarter_mean"}
     assert "| efficientnet_lite0 | tra |" in r["markdown"]
 

@@ -1,0 +1,163 @@
+"""The closed-loop track: which map reference and which history stage 2 gets each frame.
+
+On the device the two previous positions stage 2 fuses are its own earlier estimates. Fed
+blindly, one wrong start (a look-alike corridor on another deck) is followed for a whole run:
+the network learned from true histories that the track is right. The tracker keeps the history
+honest, with rules a robotics engineer can read and tune (numpy only; the edge runtime and
+`proteus-edge eval` run this same code, so the closed-loop figures are the device's):
+
+- deck: the top-1 reference votes, except that a frame whose list still holds the track's place
+  on the held deck votes for the held deck (cross-deck look-alikes of the same corridor); the
+  deck changes after `deck_switch_frames` consecutive votes for the same other deck (one odd
+  frame does not flip it); a change clears the history.
+- reference: among the top-K on the held deck whose similarity is within `sim_slack` of the
+  best, the one nearest the track's constant-velocity prediction, when it lies within `gate_m`
+  (retrieval re-ranked by the track: the right place is often 2nd-5th in an aliased corridor).
+- consistency: no such reference -> the frame disagrees with the track ("coasting": stage 2 still
+  runs on the best reference, the estimate is flagged as not confirmed); after `reset_frames`
+  disagreeing frames in a row the track is dropped and restarts from retrieval.
+- start: a new track needs two consecutive coarse (retrieved) positions within `gate_m` of each
+  other before stage 2 runs on them; otherwise the older one is discarded.
+"""
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class TrackerConfig:
+    deck_switch_frames: int = 3     # consecutive frames voting for another deck before it flips
+    gate_m: float = 5.0             # a reference this far from the prediction disagrees
+    sim_slack: float = 0.05         # similarity below the best that re-ranking may still pick
+    reset_frames: int = 5           # disagreeing frames in a row before the track restarts
+    # Off by default, measured on the demo vessel (closed-loop / separate-run stage-2 mean):
+    # re-ranking by the track feeds stage 2 a reference that confirms its own history, and
+    # holding the deck on look-alikes also holds a track that started on the wrong deck.
+    rerank: bool = False            # pick the agreeing reference nearest the prediction
+    hold_deck: bool = False         # a look-alike whose list holds the track's place: no vote
+
+
+class DeckVote:
+    """The deck changes only after `switch_frames` consecutive frames vote for the same other
+    deck; one odd frame does not flip it."""
+
+    def __init__(self, switch_frames: int = 3):
+        self.switch_frames = max(1, int(switch_frames))
+        self.current: int | None = None
+        self._candidate: int | None = None
+        self._count = 0
+
+    def update(self, vote: int) -> tuple[int, bool]:
+        """Feed this frame's vote; returns (decided deck, switched now)."""
+        if self.current is None:
+            self.current = vote
+            return vote, False
+        if vote == self.current:
+            self._candidate, self._count = None, 0
+            return self.current, False
+        if vote == self._candidate:
+            self._count += 1
+        else:
+            self._candidate, self._count = vote, 1
+        if self._count >= self.switch_frames:
+            self.current, self._candidate, self._count = vote, None, 0
+            return self.current, True
+        return self.current, False
+
+    def hint(self, deck: int | None) -> None:
+        """A deck given from outside (controller's deck hint): taken at once."""
+        self.current, self._candidate, self._count = deck, None, 0
+
+
+@dataclass
+class Selection:
+    ref: int                  # the map reference stage 2 gets as r1
+    deck: int | str           # the decided deck (as the map's deck array holds it)
+    deck_switched: bool
+    on_deck: bool             # some top-K reference lies on the decided deck
+    consistent: bool          # the reference agrees with the track (False: coasting or no track)
+    history: list | None      # [(feature, position_m, azimuth) at t-1, t-2] or None: no stage 2
+    track_reset: bool = False
+
+
+class Tracker:
+    def __init__(self, positions: np.ndarray, deck_index: np.ndarray,
+                 config: TrackerConfig | None = None):
+        self.positions = np.asarray(positions, np.float64)
+        self.deck_index = np.asarray(deck_index)
+        self.config = config or TrackerConfig()
+        self.deck_vote = DeckVote(self.config.deck_switch_frames)
+        self.history: collections.deque = collections.deque(maxlen=2)   # (feat, pos_m, az)
+        self.misses = 0             # disagreeing frames in a row
+
+    def reset(self) -> None:
+        self.history.clear()
+        self.misses = 0
+
+    def hint(self, deck: int | None) -> None:
+        self.deck_vote.hint(deck)
+        self.reset()
+
+    def predicted(self) -> np.ndarray | None:
+        if len(self.history) < 2:
+            return None
+        p1, p2 = self.history[-1][1], self.history[-2][1]
+        return 2.0 * p1 - p2
+
+    def select(self, top: np.ndarray, top_sims: np.ndarray) -> Selection:
+        """`top`: map rows sorted by similarity (best first), `top_sims` their cosines."""
+        cfg = self.config
+        vote = self.deck_index[top[0]].item()
+        pred = self.predicted()
+        held = self.deck_vote.current
+        best = float(top_sims[0])
+        if cfg.hold_deck and pred is not None and vote != held and \
+                self._near(top, top_sims, best, pred, held).any():
+            vote = held     # a look-alike on another deck, but the track's place is on the list
+        deck, switched = self.deck_vote.update(vote)
+        if switched:
+            self.reset()            # the history's positions belong to the other deck
+        on = self.deck_index[top] == deck
+        cands, sims = top[on], top_sims[on]
+        if not len(cands):
+            return Selection(int(top[0]), deck, switched, False, False, None)
+        if switched:
+            pred = None
+        if pred is None:
+            ref = int(cands[0])
+            if self.history and np.linalg.norm(self.positions[ref] - self.history[-1][1]) > \
+                    cfg.gate_m:
+                self.history.clear()    # a start that this frame contradicts
+            return Selection(ref, deck, switched, True, False, None)
+        d = np.linalg.norm(self.positions[cands] - pred, axis=1)
+        near = self._near(cands, sims, best, pred, deck)
+        if near.any():
+            self.misses = 0
+            ref = int(cands[near][np.argmin(d[near])]) if cfg.rerank else int(cands[0])
+            return Selection(ref, deck, switched, True, True, list(reversed(self.history)))
+        self.misses += 1
+        if self.misses >= cfg.reset_frames:
+            self.reset()
+            return Selection(int(cands[0]), deck, switched, True, False, None, track_reset=True)
+        return Selection(int(cands[0]), deck, switched, True, False,
+                         list(reversed(self.history)))
+
+    def _near(self, refs, sims, best: float, pred, deck) -> np.ndarray:
+        """Which of `refs` (similarities `sims`) are on `deck`, within the gate of the
+        prediction and within the similarity slack of `best` (the best of the whole list)."""
+        cfg = self.config
+        d = np.linalg.norm(self.positions[refs] - pred, axis=1)
+        return (self.deck_index[refs] == deck) & (d <= cfg.gate_m) & \
+            (sims >= best - cfg.sim_slack)
+
+    def update(self, feature: np.ndarray, position_m: np.ndarray, azimuth: float,
+               keep: bool = True) -> None:
+        """Record this frame's estimate; `keep=False` (lost) drops the track."""
+        if not keep:
+            self.reset()
+            return
+        self.history.append((np.array(feature, np.float32, copy=True),
+                             np.asarray(position_m, np.float64).copy(), float(azimuth)))

@@ -1,0 +1,96 @@
+"""The closed-loop tracker (edge/tracker.py): re-ranking by the track, a wrong start dropped,
+a contradicted start discarded, the history cleared on a deck switch. Pure numpy, no models."""
+from __future__ import annotations
+
+import numpy as np
+
+from proteus_edge.edge.tracker import Tracker, TrackerConfig
+
+# map: a corridor on deck 1 (x = 0..19 m, y = 0) and its look-alike on deck 2 (y = 50)
+POS = np.array([(float(x), 0.0) for x in range(20)] + [(float(x), 50.0) for x in range(20)])
+DECK = np.array([1] * 20 + [2] * 20)
+FEAT = np.zeros(4, np.float32)
+
+
+def step(tr: Tracker, top, sims=None):
+    top = np.asarray(top)
+    sims = np.asarray(sims if sims is not None else np.linspace(0.9, 0.8, len(top)))
+    pred = tr.predicted()
+    sel = tr.select(top, sims)
+    # stand-in for stage 2 (keeps the test about the tracker): the reference's position when it
+    # agrees with the track, the track's prediction when it does not (as the network does)
+    agree = sel.consistent or sel.history is None
+    tr.update(FEAT, POS[sel.ref] if agree else pred, 0.0)
+    return sel
+
+
+def test_walking_track_runs_stage2_and_reranks_by_prediction():
+    tr = Tracker(POS, DECK, TrackerConfig(gate_m=3.0, sim_slack=0.05, rerank=True))
+    assert step(tr, [0]).history is None              # coarse until two estimates exist
+    assert step(tr, [1]).history is None
+    sel = step(tr, [2])
+    assert sel.consistent and len(sel.history) == 2
+    assert np.allclose(sel.history[0][1], POS[1]) and np.allclose(sel.history[1][1], POS[0])
+    # the best match is a look-alike 12 m ahead; the 2nd (0.02 lower) is where the track goes
+    sel = step(tr, [15, 3], [0.90, 0.88])
+    assert sel.ref == 3 and sel.consistent
+    # outside the similarity slack the track does not override retrieval
+    sel = step(tr, [16, 4], [0.90, 0.70])
+    assert sel.ref == 16 and not sel.consistent and sel.history is not None   # coasting
+
+
+def test_a_wrong_start_is_dropped_after_reset_frames():
+    tr = Tracker(POS, DECK, TrackerConfig(gate_m=3.0, reset_frames=3))
+    for i in (10, 11, 12):                             # a confident but wrong start at x = 10..12
+        step(tr, [i])
+    sels = [step(tr, [i]) for i in (0, 1, 2)]          # retrieval now agrees elsewhere
+    assert [s.consistent for s in sels] == [False, False, False]
+    assert sels[2].track_reset and sels[2].history is None
+    # the reset frame starts the new track: one more coarse frame, then stage 2 on it
+    sels = [step(tr, [i]) for i in (3, 4)]
+    assert sels[0].history is None
+    assert sels[1].consistent and np.allclose(sels[1].history[1][1], POS[2])
+
+
+def test_a_contradicted_start_is_discarded():
+    tr = Tracker(POS, DECK, TrackerConfig(gate_m=3.0))
+    step(tr, [0])
+    assert step(tr, [10]).history is None              # 10 m away: the first one is dropped
+    assert len(tr.history) == 1 and np.allclose(tr.history[0][1], POS[10])
+    assert step(tr, [11]).history is None              # 10 and 11 agree: the track starts
+    assert step(tr, [12]).history is not None
+
+
+def test_deck_switch_clears_the_history_and_on_deck_reference_is_used():
+    tr = Tracker(POS, DECK, TrackerConfig(deck_switch_frames=3, gate_m=3.0))
+    for i in range(3):
+        step(tr, [i])
+    # one look-alike frame from deck 2 on top: the held deck's best reference is used
+    sel = step(tr, [23, 3], [0.9, 0.89])
+    assert sel.deck == 1 and sel.ref == 3 and not sel.deck_switched
+    assert step(tr, [4]).deck == 1                     # the odd vote is forgotten
+    sels = [step(tr, [24 + k]) for k in range(3)]
+    assert [s.deck for s in sels] == [1, 1, 2]
+    assert sels[-1].deck_switched and sels[-1].history is None
+    assert len(tr.history) == 1 and np.allclose(tr.history[0][1], POS[26])
+
+
+def test_lost_frame_drops_the_track():
+    tr = Tracker(POS, DECK, TrackerConfig(gate_m=3.0))
+    for i in range(3):
+        step(tr, [i])
+    tr.update(FEAT, POS[3], 0.0, keep=False)
+    assert len(tr.history) == 0 and tr.select(np.array([4]), np.array([0.9])).history is None
+
+
+def test_look_alikes_on_another_deck_do_not_flip_a_confirmed_track():
+    tr = Tracker(POS, DECK, TrackerConfig(deck_switch_frames=3, sim_slack=0.05, hold_deck=True))
+    for i in range(3):
+        step(tr, [i])
+    # five frames in a row whose best match is the same corridor one deck up, with the
+    # track's own place close behind: the deck holds and the track goes on
+    sels = [step(tr, [23 + k, 3 + k], [0.90, 0.87]) for k in range(5)]
+    assert all(s.deck == 1 and s.consistent and s.ref == 3 + k for k, s in enumerate(sels))
+    # the same frames without the track's place on the list do switch the deck
+    sels = [step(tr, [30 + k, 15], [0.90, 0.70]) for k in range(3)]
+    assert sels[-1].deck_switched and sels[-1].deck == 2

@@ -45,7 +45,8 @@ SETTINGS = {
 }
 STAGE2_SETTINGS = {
     "minmax": QuantSettings(method="minmax"),
-    "percentile": QuantSettings(method="percentile"),
+    # percentile is left out: ORT's histogram merge fails on stage 2 ("Too many bins": a tensor
+    # whose first batch is near-constant gets a tiny bin width that later batches overflow).
     "minmax_per_tensor": QuantSettings(method="minmax", per_channel=False),
     "minmax_phi_only": QuantSettings(method="minmax", only_prefixes=("/phi",)),
 }

@@ -34,7 +34,12 @@ class QuantSettings:
     exclude: tuple[str, ...] = ()          # node names (or name prefixes) kept in float
     exclude_op_types: tuple[str, ...] = ()  # e.g. ("Sigmoid",)
     only_prefixes: tuple[str, ...] = ()     # quantize only nodes whose name starts so
-    float_first_convs: int = 0              # the first N Conv nodes (the stem...) kept in float
+    # The first N Conv nodes kept in float. 1 (the stem) by default: measured by
+    # bench/quant_ablation.py on the demo vessel (2 shared cores, load 6-9, 1 thread):
+    # fp32 31.3 ms; all-int8 18.1 ms (1.73x), R@1 60.9 vs 60.0, stage-2 mean +5.6 %;
+    # float stem 17.9 ms (1.75x), R@1 60.2, stage-2 mean +3.0 % (inside the 5 % default).
+    # The 3-channel stem is slower in int8 than in fp32 (ORT profile 1.4 vs 0.75 ms).
+    float_first_convs: int = 1
     activation: str = "u8"                  # u8 (U8S8, the x86 VNNI fast path) or s8 (S8S8)
     activation_symmetric: bool = False
     quant_format: str = "qdq"               # qdq or qoperator (QLinearConv in the file)

@@ -31,7 +31,8 @@ def register(sub) -> None:
                    help="stage-2 training r1: the paper's 4-frame tuple, real stage-1 top-K "
                         "(default) or both")
     p.add_argument("--history-noise", type=float,
-                   help="std (m) of noise on the previous-frame positions in training (default 0)")
+                   help="scale (m) of the offset put on the previous-frame positions in training "
+                        "(default 2; 0 = the paper's true history)")
     p.add_argument("--tuples-per-epoch", type=int,
                    help="stage-2 tuples drawn per epoch (CPU default 1600; 0 = all, as the paper)")
     p.add_argument("--stage1-from", help="with --stage 2: copy stage 1 from this models folder")

@@ -49,7 +49,10 @@ def _bloom(img: np.ndarray, strength: float) -> np.ndarray:
     glow = cv2.GaussianBlur(small, (0, 0), sigmaX=max(1.0, w / 400.0))
     wide = cv2.GaussianBlur(small, (0, 0), sigmaX=max(2.0, w / 90.0))
     glow = cv2.resize(glow * 0.6 + wide * 0.4, (w, h), interpolation=cv2.INTER_LINEAR)
-    return img + glow * strength * 8.0
+    glow *= strength
+    glow *= 8.0
+    img += glow                            # in place: the caller owns img
+    return img
 
 
 def _filmic(x: np.ndarray) -> np.ndarray:
@@ -74,8 +77,9 @@ def expose(hdr: np.ndarray, s: SensorSettings, rng: np.random.Generator,
     if walk_px > 0.6:
         img = cv2.GaussianBlur(img, (0, 0), sigmaX=walk_px * 0.5)
     # auto exposure on the log-average luminance (mid-grey 0.18), limited gain
-    lum = 0.2126 * img[..., 0] + 0.7152 * img[..., 1] + 0.0722 * img[..., 2]
-    key = float(np.exp(np.mean(np.log(lum[::4, ::4] + 1e-4))))
+    sub = img[::4, ::4]                    # metering reads every 4th pixel
+    lum = 0.2126 * sub[..., 0] + 0.7152 * sub[..., 1] + 0.0722 * sub[..., 2]
+    key = float(np.exp(np.mean(np.log(lum + 1e-4))))
     gain = min(s.max_gain, 0.18 / max(key, 1e-6)) * s.exposure_bias
     img *= gain
     img = _bloom(img, s.bloom)
@@ -88,12 +92,23 @@ def expose(hdr: np.ndarray, s: SensorSettings, rng: np.random.Generator,
     cols = (np.arange(w) + 0.5) / w * 360.0 - 180.0
     rear = np.clip((np.abs(cols) - 85.0) / 10.0, 0.0, 1.0).astype(np.float32)
     img *= (1.0 + (s.seam_gain - 1.0) * rear)[None, :, None]
-    # sensor noise (in linear units after gain: worse at high gain)
-    sigma = np.sqrt(np.maximum(img, 0.0) * s.shot_noise * gain + (s.read_noise * gain) ** 2)
-    img += rng.standard_normal(img.shape, dtype=np.float32) * sigma
-    # filmic curve + sRGB encoding through one lookup table (the curve saturates at x = 16)
-    idx = np.minimum(np.maximum(img, 0.0) * np.float32(_LUT_SCALE), _LUT_SIZE - 1).astype(np.int32)
-    return _TONE_LUT[idx[..., ::-1]]
+    # sensor noise (in linear units after gain: worse at high gain), in place:
+    # img += N(0, 1) * sqrt(max(img, 0) * shot * gain + (read * gain)^2)
+    sigma = np.maximum(img, 0.0)
+    sigma *= s.shot_noise
+    sigma *= gain
+    sigma += (s.read_noise * gain) ** 2
+    np.sqrt(sigma, out=sigma)
+    noise = rng.standard_normal(img.shape, dtype=np.float32)
+    noise *= sigma
+    img += noise
+    # filmic curve + sRGB encoding through one lookup table (the curve saturates at x = 16):
+    # index min(max(img, 0) * scale, size - 1), channels reversed to BGR
+    np.maximum(img, 0.0, out=img)
+    img *= np.float32(_LUT_SCALE)
+    np.minimum(img, _LUT_SIZE - 1, out=img)
+    idx = img[..., ::-1].astype(np.int32)
+    return _TONE_LUT[idx]
 
 
 _LUT_SIZE = 1 << 16

@@ -222,7 +222,7 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
             frame_s[run.name] += t_frame
             cpu_s[run.name] += c_frame
 
-    t_render0 = time.perf_counter()
+    t_render0, c_main0 = time.perf_counter(), time.process_time()
     init_args = (seed, cfg["vessel"], run_dicts, cfg["crop_size"], xhz_size)
     bar = (lambda it: progress(it, total=len(tasks), description="sim: rendering")) if show_progress \
         else (lambda it: it)
@@ -239,6 +239,9 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
     for w in writers_m.values():
         w.close()
     t_render_total = time.perf_counter() - t_render0
+    c_main = time.process_time() - c_main0
+    if workers <= 1:                    # the frames were rendered in this process
+        c_main = max(0.0, c_main - sum(cpu_s.values()))
 
     t0 = time.perf_counter()
     floorplan.draw_all(vessel, runs, out / "floorplans")
@@ -261,7 +264,12 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
                     "frame_wall_per_run": {k: round(v, 2) for k, v in frame_s.items()},
                     "frame_cpu_per_run": {k: round(v, 2) for k, v in cpu_s.items()},
                     "cpu_s_per_frame": {r.name: round(cpu_s[r.name] / max(1, per_run[r.name]), 3)
-                                        for r in runs}},
+                                        for r in runs},
+                    # the main process (labels, MCAP) while the workers render, and what the
+                    # rendering would take on an idle machine: all of its CPU over the cores used
+                    "main_cpu_rendering": round(c_main, 2),
+                    "rendering_wall_if_idle_estimate": round(
+                        (sum(cpu_s.values()) + c_main) / max(1, min(workers, os.cpu_count() or 1)), 1)},
         "panoramas_per_second": round(len(tasks) / max(t_render_total, 1e-9), 3),
         "machine": {"cpus": os.cpu_count(), "load_average_start": load_start,
                     "load_average_end": _loadavg()},

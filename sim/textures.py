@@ -61,30 +61,71 @@ class MaterialTable:
 
 
 # --------------------------------------------------------------------------- noise
+_HASH_X, _HASH_Y, _HASH_MIX = np.uint32(374761393), np.uint32(668265263), np.uint32(1274126177)
+
+
+def _lattice_key(i: np.ndarray) -> np.ndarray:
+    """uint32 of integer-valued lattice coordinates, wrapping as int64 -> uint32 does."""
+    return np.ascontiguousarray(i.astype(np.int64).view(np.uint32)[..., ::2])   # low words
+
+
+def _mix(h: np.ndarray) -> np.ndarray:
+    """Finalize uint32 hashes (in place) -> float in [0, 1)."""
+    h ^= h >> np.uint32(13)
+    h *= _HASH_MIX
+    h ^= h >> np.uint32(16)
+    h &= np.uint32(0xFFFFFF)
+    out = h.astype(np.float32)
+    out *= np.float32(1.0 / 0x1000000)          # exact: a power of two
+    return out
+
+
 def _hash(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
     """Integer lattice hash -> float in [0, 1) (wrapping uint32 arithmetic, vectorized)."""
-    h = (ix.astype(np.uint32) * np.uint32(374761393) + iy.astype(np.uint32) * np.uint32(668265263)
-         + np.uint32(seed * 2246822519 % 2**32))
-    h = (h ^ (h >> np.uint32(13))) * np.uint32(1274126177)
-    h = h ^ (h >> np.uint32(16))
-    return (h & np.uint32(0xFFFFFF)).astype(np.float32) / np.float32(0x1000000)
+    return _mix(ix.astype(np.uint32) * _HASH_X + iy.astype(np.uint32) * _HASH_Y
+                + np.uint32(seed * 2246822519 % 2**32))
 
 
 def value_noise(u: np.ndarray, v: np.ndarray, seed: int = 0) -> np.ndarray:
     """Smooth value noise in [0, 1] with unit lattice spacing."""
     fu, fv = np.floor(u), np.floor(v)
-    iu, iv = fu.astype(np.int64), fv.astype(np.int64)
-    tu, tv = (u - fu).astype(np.float32), (v - fv).astype(np.float32)
-    tu, tv = tu * tu * (3 - 2 * tu), tv * tv * (3 - 2 * tv)
-    a, b = _hash(iu, iv, seed), _hash(iu + 1, iv, seed)
-    c, d = _hash(iu, iv + 1, seed), _hash(iu + 1, iv + 1, seed)
-    return (a + (b - a) * tu) * (1 - tv) + (c + (d - c) * tu) * tv
+    tu = np.subtract(u, fu).astype(np.float32, copy=False)
+    tv = np.subtract(v, fv).astype(np.float32, copy=False)
+    # smoothstep t * t * (3 - 2 t), in place
+    su = np.multiply(tu, 2)
+    np.subtract(3, su, out=su)
+    tu *= tu
+    tu *= su
+    np.multiply(tv, 2, out=su)
+    np.subtract(3, su, out=su)
+    tv *= tv
+    tv *= su
+    # the hash is linear in the lattice coordinates before its finalizer, so the four corners
+    # are the first one plus constants (same values as _hash of each corner)
+    a = _lattice_key(fu) * _HASH_X
+    a += _lattice_key(fv) * _HASH_Y
+    a += np.uint32(seed * 2246822519 % 2**32)
+    b = a + _HASH_X
+    c = a + _HASH_Y
+    d = b + _HASH_Y
+    a, b, c, d = _mix(a), _mix(b), _mix(c), _mix(d)
+    # (a + (b - a) tu) (1 - tv) + (c + (d - c) tu) tv, in place
+    b -= a
+    b *= tu
+    b += a
+    d -= c
+    d *= tu
+    d += c
+    b *= np.subtract(1, tv, out=su)
+    d *= tv
+    b += d
+    return b
 
 
 def fbm(u: np.ndarray, v: np.ndarray, seed: int = 0, octaves: int = 2) -> np.ndarray:
-    out = np.zeros(np.shape(u), np.float32)
-    amp, total = 1.0, 0.0
-    for o in range(octaves):
+    out = value_noise(u, v, seed)
+    amp, total = 0.5, 1.0
+    for o in range(1, octaves):
         out += amp * value_noise(u * (2 ** o), v * (2 ** o), seed + 17 * o)
         total += amp
         amp *= 0.5
@@ -109,11 +150,13 @@ def albedo(kind: int, mats: dict[str, np.ndarray], mat_ids: np.ndarray, u: np.nd
     axis (lets the same wall pattern differ per deck); fp: the pixel footprint on the surface in
     metres — patterns finer than a pixel fade to their mean instead of aliasing into moiré.
     """
+    n = len(mat_ids)
+    if n and mat_ids.min() == mat_ids.max():     # one material: its constants broadcast
+        mat_ids = mat_ids[:1]
     c1 = mats["color"][mat_ids]
     c2 = mats["color2"][mat_ids]
     s = mats["scale"][mat_ids]
     k = mats["contrast"][mat_ids]
-    n = len(mat_ids)
 
     def aa(period):                      # 1 while the pattern is resolved, 0 once sub-pixel
         return np.clip(1.5 - 2.0 * fp / period, 0.0, 1.0).astype(np.float32)
@@ -125,17 +168,19 @@ def albedo(kind: int, mats: dict[str, np.ndarray], mat_ids: np.ndarray, u: np.nd
     if kind == RUSTY:
         # scale = how rusty (0..1): blotches from low-frequency noise, streaks running down
         g = fbm(u / 0.45 + w * 0.37, v / 0.45, seed + 5, 3)
-        streak = value_noise(u / 0.05, v / 1.5, seed + 9)
+        a05 = aa(0.05)
+        streak = _fine_noise(u, v, 0.05, 1.5, seed + 9, a05)
         thr = 0.78 - 0.18 * s
-        rust = np.clip((g - thr) * 7.0 + (streak - 0.5) * 0.4 * aa(0.05), 0.0, 1.0)
+        rust = np.clip((g - thr) * 7.0 + (streak - 0.5) * 0.4 * a05, 0.0, 1.0)
         base = c1 * (1.0 + k * (value_noise(u / 0.3, v / 0.3, seed) - 0.5) * 2)[:, None]
         return base * (1 - rust[:, None]) + c2 * rust[:, None]
     if kind == TILES:
         fu, fv = _frac(u / s), _frac(v / s)
         grout = ((np.minimum(fu, 1 - fu) < 0.03) | (np.minimum(fv, 1 - fv) < 0.03)).astype(np.float32)
         tile = 0.9 + 0.2 * _hash(np.floor(u / s).astype(np.int64), np.floor(v / s).astype(np.int64), seed)
-        speck = value_noise(u / 0.02, v / 0.02, seed + 3)
-        col = c1 * (tile * (1 + k * aa(0.02) * (speck - 0.5)))[:, None]
+        a02 = aa(0.02)
+        speck = _fine_noise(u, v, 0.02, 0.02, seed + 3, a02)
+        col = c1 * (tile * (1 + k * a02 * (speck - 0.5)))[:, None]
         return _blend(col, c2, grout, aa(0.06 * s), 0.12)
     if kind == WOOD:
         warp = value_noise(u * 0.5, v * 4.0, seed + 11)
@@ -145,9 +190,10 @@ def albedo(kind: int, mats: dict[str, np.ndarray], mat_ids: np.ndarray, u: np.nd
         t = (grain * 0.7 + plank * 0.3)[:, None]
         return c1 * (1 - t) + c2 * t
     if kind == METAL:
-        b = value_noise(u / 0.01, v / 0.4, seed + 21)
+        a01 = aa(0.01)
+        b = _fine_noise(u, v, 0.01, 0.4, seed + 21, a01)
         g = fbm(u / 0.5, v / 0.5, seed + 4, 2)
-        return c1 * (1 + k * aa(0.01) * (b - 0.5) + k * (g - 0.5))[:, None]
+        return c1 * (1 + k * a01 * (b - 0.5) + k * (g - 0.5))[:, None]
     if kind == GRATING:
         fu, fv = _frac(u / 0.035), _frac(v / 0.1)
         bar = ((fu < 0.3) | (fv < 0.12)).astype(np.float32)
@@ -166,7 +212,8 @@ def albedo(kind: int, mats: dict[str, np.ndarray], mat_ids: np.ndarray, u: np.nd
         fu, fv = _frac(u / s), _frac(v / s)
         seam = ((np.minimum(fu, 1 - fu) < 0.012) | (np.minimum(fv, 1 - fv) < 0.012)).astype(np.float32)
         p = 0.94 + 0.1 * _hash(np.floor(u / s).astype(np.int64), np.floor(v / s).astype(np.int64), seed)
-        col = c1 * (p * (1 + k * aa(0.04) * (value_noise(u / 0.04, v / 0.04, seed) - 0.5)))[:, None]
+        a04 = aa(0.04)
+        col = c1 * (p * (1 + k * a04 * (_fine_noise(u, v, 0.04, 0.04, seed, a04) - 0.5)))[:, None]
         return _blend(col, c2, seam, aa(0.024 * s), 0.048)
     if kind == WALLPANEL:
         fu = _frac(u / s)
@@ -175,10 +222,24 @@ def albedo(kind: int, mats: dict[str, np.ndarray], mat_ids: np.ndarray, u: np.nd
         col = c1 * (1 + k * (g - 0.5) * 2)[:, None]
         return _blend(col, c2, seam, aa(0.012 * s), 0.012)
     if kind == FABRIC:
-        f = value_noise(u / 0.008, v / 0.008, seed + 30)
+        a008 = aa(0.008)
+        f = _fine_noise(u, v, 0.008, 0.008, seed + 30, a008)
         g = value_noise(u / 0.3, v / 0.3, seed + 31)
-        return c1 * (1 + k * aa(0.008) * (f - 0.5) + 0.5 * k * (g - 0.5))[:, None]
-    return c1
+        return c1 * (1 + k * a008 * (f - 0.5) + 0.5 * k * (g - 0.5))[:, None]
+    return np.broadcast_to(c1, (n, 3))
+
+
+def _fine_noise(u, v, su: float, sv: float, seed: int, resolved: np.ndarray) -> np.ndarray:
+    """value_noise(u / su, v / sv) where a fine pattern is resolved (resolved > 0); elsewhere it
+    is multiplied by resolved = 0 and not worth computing, so it is the mean 0.5 there (same
+    result, bit for bit)."""
+    idx = np.flatnonzero(resolved > 0)
+    if len(idx) == len(u):
+        return value_noise(u / su, v / sv, seed)
+    out = np.full(len(u), 0.5, np.float32)
+    if len(idx):
+        out[idx] = value_noise(u[idx] / su, v[idx] / sv, seed)
+    return out
 
 
 def _blend(base: np.ndarray, other: np.ndarray, mask: np.ndarray, resolved: np.ndarray,

@@ -92,12 +92,20 @@ class RoomGrid:
         return np.searchsorted(bounds, z)
 
     def lookup(self, p: np.ndarray) -> np.ndarray:
-        li = self.level_of(p[:, 2])
-        i = np.clip(((p[:, 0] - self.x0) / self.RES).astype(np.int64), 0, self.nx - 1)
-        j = np.clip(((p[:, 1] - self.y0) / self.RES).astype(np.int64), 0, self.ny - 1)
-        inside = ((p[:, 0] >= self.x0) & (p[:, 0] < self.x0 + self.nx * self.RES)
-                  & (p[:, 1] >= self.y0) & (p[:, 1] < self.y0 + self.ny * self.RES))
-        return np.where(inside, self.grid[li, j, i], 0)
+        x, y = p[:, 0], p[:, 1]
+        # cells as (x - x0) / RES truncated and clipped; one flat index into the raster
+        i = np.clip(((x - self.x0) / self.RES).astype(np.int64), 0, self.nx - 1)
+        j = np.clip(((y - self.y0) / self.RES).astype(np.int64), 0, self.ny - 1)
+        flat = self.level_of(p[:, 2])
+        flat *= self.ny
+        flat += j
+        flat *= self.nx
+        flat += i
+        room = self.grid.reshape(-1)[flat]
+        inside = ((x >= self.x0) & (x < self.x0 + self.nx * self.RES)
+                  & (y >= self.y0) & (y < self.y0 + self.ny * self.RES))
+        room[~inside] = 0
+        return room
 
 
 def _material_table() -> tx.MaterialTable:

@@ -19,6 +19,8 @@ fits its projection on XHZ. `pre` stops there: backbone weights untouched.
 """
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 
 import numpy as np
@@ -40,6 +42,34 @@ STAGE1_DEFAULTS = {
 }
 
 
+def keep_freed_memory(limit: int = 1 << 30) -> bool:
+    """Ask glibc to serve big blocks from the heap and keep freed memory (up to `limit`)
+    instead of mmap/munmap per tensor: every fine-tuning step allocates and frees ~100 MB
+    buffers, and the page faults of fresh mmaps cost as much CPU as the step's arithmetic
+    (measured: 0.9 s system time per step of 2.5 s). Allocation policy only; results are
+    unchanged. Returns whether it took effect (False off glibc)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        return bool(libc.mallopt(m_mmap_threshold, limit)) and bool(libc.mallopt(m_trim_threshold, limit))
+    except (OSError, AttributeError):
+        return False
+
+
+@contextlib.contextmanager
+def phase(times: dict, name: str):
+    """Add the wall and CPU seconds of the block to times[name] (the machine is shared, so
+    CPU seconds and the load average say more than wall time alone)."""
+    w, c = time.perf_counter(), time.process_time()
+    yield
+    entry = times.setdefault(name, {"wall_s": 0.0, "cpu_s": 0.0})
+    entry["wall_s"] = round(entry["wall_s"] + time.perf_counter() - w, 2)
+    entry["cpu_s"] = round(entry["cpu_s"] + time.process_time() - c, 2)
+    entry["load_avg_1m"] = round(os.getloadavg()[0], 2)
+
+
 @torch.no_grad()
 def init_aggregator(split: SplitStage1, acts: torch.Tensor, sample: int = 3000, seed: int = 0):
     """Unsupervised projection init (PCA) from the frozen activations of train crops."""
@@ -54,6 +84,20 @@ def init_aggregator(split: SplitStage1, acts: torch.Tensor, sample: int = 3000, 
         init_linear_pca(agg.reduce, pts)
         agg.init_from_features(pts)
     init_linear_pca(agg.proj, agg.pre(local))
+
+
+def step_descriptors(split: SplitStage1, anchor_acts: torch.Tensor, train_acts: torch.Tensor,
+                     p_idx: np.ndarray, n_idx: np.ndarray):
+    """Descriptors of a step's anchors [B, D], positives [B, D] and negatives [B, n_neg, D].
+    Hard negatives (and positives) repeat within a batch, so each distinct train row goes
+    through the tail once and is gathered back: the same loss and gradients (the tail is in
+    eval mode, rows are independent) for a fraction of the work."""
+    rows = np.concatenate([p_idx, n_idx.reshape(-1)])
+    uniq, inverse = np.unique(rows, return_inverse=True)
+    d, _ = split.from_acts(torch.cat([anchor_acts, train_acts[uniq]]))
+    b = len(anchor_acts)
+    gathered = d[b:][torch.from_numpy(inverse.reshape(-1))]
+    return d[:b], gathered[:len(p_idx)], gathered[len(p_idx):].view(b, n_idx.shape[1], -1)
 
 
 def val_recall(split: SplitStage1, acts_all: torch.Tensor, table: CropTable) -> float:
@@ -72,30 +116,36 @@ def train_stage1(ds, table: CropTable, cfg: dict, cache_dir, weights=None,
     """Returns the model, its split view, the clean frozen activations of every row of
     `table` (the whole survey) and a report."""
     cfg = STAGE1_DEFAULTS | cfg
+    keep_freed_memory()
     torch.manual_seed(cfg["seed"])
     model = Stage1Model(cfg["backbone"], cfg["aggregator"], cfg["dim"], weights=weights,
                         input_size=cfg.get("input_size"), timm_kwargs=cfg.get("timm_kwargs"))
     model.eval()
     size = model.spec.input_size
     split = SplitStage1(model, cfg["trainable_blocks"] if model.kind == "cnn" else 0)
-    t0 = time.time()
-    acts = cached_activations(split, ds, table, size, cache_dir, description="stage 1: frozen pass")
-    t_cache = time.time() - t0
+    times: dict = {}
+    with phase(times, "frozen_pass"):
+        acts = cached_activations(split, ds, table, size, cache_dir, log=log,
+                                  description="stage 1: frozen pass")
     train = np.flatnonzero(table.split == "train")
-    init_aggregator(split, acts[train], seed=cfg["seed"])
+    with phase(times, "init_aggregator"):
+        init_aggregator(split, acts[train], seed=cfg["seed"])
+    with phase(times, "val"):
+        r1_before = val_recall(split, acts, table)
     report = {"mode": cfg["mode"], "backbone": model.spec.name, "aggregator": cfg["aggregator"],
               "input_size": size, "trainable_blocks": split.trainable_blocks,
-              "frozen_pass_s": round(t_cache, 1), "val_r1_by_epoch": [val_recall(split, acts, table)]}
+              "frozen_pass_s": times["frozen_pass"]["wall_s"], "val_r1_by_epoch": [r1_before],
+              "times": times}
     log(f"stage 1 ({cfg['mode']}): val R@1 before fine-tuning {report['val_r1_by_epoch'][0]:.1f} %")
     if cfg["mode"] == "tra" and cfg["epochs"] > 0:
         t1 = time.time()
-        report |= finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log)
+        report |= finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log, times)
         report["finetune_s"] = round(time.time() - t1, 1)
     model.mode = cfg["mode"]
     return model, split, acts, report
 
 
-def finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log) -> dict:
+def finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log, times) -> dict:
     rng = np.random.default_rng(cfg["seed"])
     model = split.model
     sub = CropTable([table.views[i] for i in train], table.xy[train], table.deck[train],
@@ -112,8 +162,10 @@ def finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log) -
     if cfg["augment"]:
         pool = CropTable([sub.views[i] for i in has_pos], sub.xy[has_pos], sub.deck[has_pos],
                          sub.yaw[has_pos], sub.scene[has_pos], sub.index[has_pos], sub.split[has_pos])
-        anchors_acts[has_pos] = cached_activations(split, ds, pool, size, cache_dir, augmented=True,
-                                                   seed=cfg["seed"], description="stage 1: augmented pass")
+        with phase(times, "augmented_pass"):
+            anchors_acts[has_pos] = cached_activations(split, ds, pool, size, cache_dir, augmented=True,
+                                                       seed=cfg["seed"], log=log,
+                                                       description="stage 1: augmented pass")
     else:
         anchors_acts = train_acts
     params = split.trainable_parameters()
@@ -124,36 +176,39 @@ def finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log) -
     opt = torch.optim.AdamW(params, lr=cfg["lr"], weight_decay=cfg["weight_decay"])
     best = (report["val_r1_by_epoch"][0], {k: v.clone() for k, v in model.state_dict().items()}, 0)
     losses = []
+    rows_seen = [0, 0]      # positive/negative rows drawn, distinct ones run through the tail
     steps_per_epoch = int(np.ceil(min(cfg["anchors_per_epoch"], len(has_pos)) / cfg["batch"]))
     total = steps_per_epoch * cfg["epochs"]
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / max(1, total // 10)) * 0.5 * (1 + np.cos(np.pi * s / total)))
     for epoch in range(1, cfg["epochs"] + 1):
-        desc, _ = descriptors_features(split, train_acts)           # mining with current model
-        sim = desc @ desc.T
+        with phase(times, "mining"):
+            desc, _ = descriptors_features(split, train_acts)       # mining with current model
+            sim = desc @ desc.T
         anchors = rng.permutation(has_pos)[:cfg["anchors_per_epoch"]]
         epoch_loss = []
         batches = range(0, len(anchors), cfg["batch"])
-        for s in progress(batches, total=len(batches), description=f"stage 1 fine-tune epoch {epoch}"):
-            a = anchors[s:s + cfg["batch"]]
-            p_idx = np.array([np.flatnonzero(pos[i])[np.argmin(sim[i, pos[i]])] for i in a])
-            n_idx = np.stack([np.flatnonzero(neg_ok[i])[np.argsort(-sim[i, neg_ok[i]])[:cfg["n_neg"]]]
-                              if neg_ok[i].sum() >= cfg["n_neg"] else
-                              rng.choice(np.flatnonzero(neg_ok[i]), cfg["n_neg"]) for i in a])
-            da, _ = split.from_acts(anchors_acts[a])
-            dp, _ = split.from_acts(train_acts[p_idx])
-            dn, _ = split.from_acts(train_acts[n_idx.reshape(-1)])
-            dn = dn.view(len(a), cfg["n_neg"], -1)
-            s_ap = (da * dp).sum(-1, keepdim=True)
-            s_an = (da.unsqueeze(1) * dn).sum(-1)
-            loss = F.relu(cfg["margin"] - s_ap + s_an).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            epoch_loss.append(float(loss.detach()))
+        with phase(times, "steps"):
+            for s in progress(batches, total=len(batches), description=f"stage 1 fine-tune epoch {epoch}"):
+                a = anchors[s:s + cfg["batch"]]
+                p_idx = np.array([np.flatnonzero(pos[i])[np.argmin(sim[i, pos[i]])] for i in a])
+                n_idx = np.stack([np.flatnonzero(neg_ok[i])[np.argsort(-sim[i, neg_ok[i]])[:cfg["n_neg"]]]
+                                  if neg_ok[i].sum() >= cfg["n_neg"] else
+                                  rng.choice(np.flatnonzero(neg_ok[i]), cfg["n_neg"]) for i in a])
+                da, dp, dn = step_descriptors(split, anchors_acts[a], train_acts, p_idx, n_idx)
+                rows_seen[0] += p_idx.size + n_idx.size
+                rows_seen[1] += len(np.unique(np.concatenate([p_idx, n_idx.ravel()])))
+                s_ap = (da * dp).sum(-1, keepdim=True)
+                s_an = (da.unsqueeze(1) * dn).sum(-1)
+                loss = F.relu(cfg["margin"] - s_ap + s_an).mean()
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                sched.step()
+                epoch_loss.append(float(loss.detach()))
         losses.append(float(np.mean(epoch_loss)))
-        r1 = val_recall(split, acts, table)
+        with phase(times, "val"):
+            r1 = val_recall(split, acts, table)
         report["val_r1_by_epoch"].append(r1)
         log(f"stage 1 epoch {epoch}: loss {losses[-1]:.4f}, val R@1 {r1:.1f} %")
         if r1 >= best[0]:
@@ -162,4 +217,4 @@ def finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log) -
     for p in model.parameters():
         p.requires_grad_(False)
     return {"loss_by_epoch": losses, "best_epoch": best[2], "best_val_r1": best[0],
-            "steps": total}
+            "steps": total, "distinct_row_fraction": round(rows_seen[1] / max(1, rows_seen[0]), 3)}

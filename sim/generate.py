@@ -70,6 +70,28 @@ def _worker_init(seed: int, vessel_params: dict, runs: list[dict], crop_size: in
     _W["scenes"] = {}
 
 
+def _keep_freed_memory() -> None:
+    """A frame allocates and frees the same large numpy temporaries again and again; glibc gives
+    blocks over 128 KiB back to the kernel at once (mmap/munmap), so every temporary faults in
+    fresh zeroed pages (about a tenth of a worker's CPU). A render worker keeps freed memory for
+    reuse instead (its peak use is a few hundred MB). No-op where libc is not glibc."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3
+    libc.mallopt(M_MMAP_THRESHOLD, 1 << 30)
+    libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+    libc.mallopt(M_TOP_PAD, 64 << 20)
+
+
+def _pool_init(*args) -> None:
+    _keep_freed_memory()               # a worker process of its own: its allocator, its choice
+    _worker_init(*args)
+
+
 def _scene_for_run(ri: int):
     from proteus_edge.sim.render import RenderScene
 
@@ -232,7 +254,7 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
     else:
         import multiprocessing as mp
 
-        with mp.get_context("fork").Pool(workers, initializer=_worker_init, initargs=init_args) as pool:
+        with mp.get_context("fork").Pool(workers, initializer=_pool_init, initargs=init_args) as pool:
             consume(bar(pool.imap(_render_task, tasks, chunksize=1)))
     for w in writers_x.values():
         w.close()

@@ -23,11 +23,11 @@ from proteus_edge.report import write_json
 
 PRESETS = {
     # The sample vessel of the README.
-    # Stage 2 for 3 epochs: on two cores the default 12 take ~10 min alone (measured: 3 epochs
-    # 190 s, val mean 0.236 m), and the demo's budget is 30 min for everything.
-    # int8 measured on this vessel with MinMax calibration: R@1 +0.8 points, stage-2 mean error
-    # +5.6 % over the decks, just past the default 5 % (export issue: better settings wanted).
-    "demo": {"seed": 7, "sim": [], "train": ["--epochs", "3"], "export": ["--tol-stage2", "10"],
+    # Stage 2 for 3 epochs: on two cores the default 12 take ~10 min alone, and the demo's
+    # budget is 30 min for everything (a fresh make demo measured 21.5 min with 3).
+    # int8 at the export defaults (float stem conv) on this vessel: R@1 +1.5 points, stage-2
+    # mean error -1.3 % over the decks, inside the default tolerances.
+    "demo": {"seed": 7, "sim": [], "train": ["--epochs", "3"], "export": [],
              "run_speed": "1"},
     # A few minutes end to end, for the slow end-to-end test.
     "tiny": {"seed": 0, "sim": [],

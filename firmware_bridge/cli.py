@@ -80,6 +80,20 @@ def format_message(msg, t: float) -> str:
     return f"{head} " + " ".join(f"{k}={v}" for k, v in fields.items())
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _stop_on_signals() -> None:
+    """SIGINT and SIGTERM end listening with the report written. Installed explicitly because a
+    process started in the background by a non-interactive shell inherits SIGINT *ignored*,
+    and Python then never raises KeyboardInterrupt (found when `make test` ran under `&`)."""
+    import signal
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _interrupt)
+
+
 def listen_main(args: argparse.Namespace) -> int:
     import json
     import sys
@@ -89,6 +103,7 @@ def listen_main(args: argparse.Namespace) -> int:
     from proteus_edge.firmware_bridge.protocol import COUNTERS, Ack, Heartbeat, message_to_dict
     from proteus_edge.report import write_json
 
+    _stop_on_signals()
     if args.count is not None and args.count < 1:
         raise UserError("--count must be at least 1")
     if args.timeout is not None and args.timeout <= 0:

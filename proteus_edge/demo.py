@@ -139,7 +139,7 @@ def run_demo(args) -> int:
                                                preset["run_speed"], "--json", out / "run.json"), [])
             finally:
                 time.sleep(0.5)                      # the last frames cross the cable
-                listen.send_signal(signal.SIGINT)    # listen writes its report and exits
+                listen.send_signal(signal.SIGTERM)   # listen writes its report and exits
                 try:
                     listen.wait(timeout=20)
                 except subprocess.TimeoutExpired:

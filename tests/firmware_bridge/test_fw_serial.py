@@ -149,6 +149,33 @@ def test_listen_human_output_in_a_subprocess(pty_pair, tmp_path):
     assert "listen: " in r.stderr and "no errors" in r.stderr
 
 
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_listen_stopped_by_a_signal_writes_its_report_even_if_sigint_was_ignored(
+        pty_pair, tmp_path, sig):
+    """A background job of a non-interactive shell starts with SIGINT ignored (as `make test`
+    run under `&` does); listen must still stop on SIGINT/SIGTERM and write its report."""
+    import signal
+
+    master, name = pty_pair
+    report = tmp_path / "listen.json"
+    edge = FakeEdge(master, hz=10)
+    edge.start()
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "proteus_edge", "listen", "--serial", name,
+                                 "--jsonl", "--json", str(report)], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+        first = proc.stdout.readline()          # listening: one frame has arrived
+        proc.send_signal(getattr(signal, sig))
+        out, err = proc.communicate(timeout=20)
+    finally:
+        edge.stop.set()
+        edge.join(2)
+    assert json.loads(first)["type"] in ("pose", "heartbeat")
+    r = json.loads(report.read_text())
+    assert r["interrupted"] is True and r["frames_received"] >= 1 and r["crc_errors"] == 0
+
+
 def test_listen_on_loop_url_hears_its_own_commands_unacked(tmp_path, capsys):
     report = tmp_path / "r.json"
     rc = main(["listen", "--serial", "loop://", "--send", "reset", "--send", "deck-hint=none",

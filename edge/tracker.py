@@ -6,14 +6,14 @@ the network learned from true histories that the track is right. The tracker kee
 honest, with rules a robotics engineer can read and tune (numpy only; the edge runtime and
 `proteus-edge eval` run this same code, so the closed-loop figures are the device's):
 
-- deck: the top-1 reference votes, except that a frame whose list still holds the track's place
-  on the held deck votes for the held deck (cross-deck look-alikes of the same corridor); the
-  deck changes after `deck_switch_frames` consecutive votes for the same other deck (one odd
-  frame does not flip it); a change clears the history.
-- reference: among the top-K on the held deck whose similarity is within `sim_slack` of the
-  best, the one nearest the track's constant-velocity prediction, when it lies within `gate_m`
-  (retrieval re-ranked by the track: the right place is often 2nd-5th in an aliased corridor).
-- consistency: no such reference -> the frame disagrees with the track ("coasting": stage 2 still
+- deck: the top-1 reference votes; the deck changes after `deck_switch_frames` consecutive votes
+  for the same other deck (one odd frame does not flip it); a change clears the history.
+  (`hold_deck`, off by default: a frame whose list still holds the track's place on the held
+  deck votes for the held deck.)
+- reference: the best top-K reference on the held deck. (`rerank`, off by default: among those
+  within `sim_slack` of the best, the one nearest the track's constant-velocity prediction.)
+- consistency: no top-K reference on the held deck within `gate_m` of the prediction and within
+  `sim_slack` of the best similarity -> the frame disagrees with the track ("coasting": stage 2 still
   runs on the best reference, the estimate is flagged as not confirmed); after `reset_frames`
   disagreeing frames in a row the track is dropped and restarts from retrieval.
 - start: a new track needs two consecutive coarse (retrieved) positions within `gate_m` of each

@@ -132,11 +132,13 @@ class Tracker:
                     cfg.gate_m:
                 self.history.clear()    # a start that this frame contradicts
             return Selection(ref, deck, switched, True, False, None)
-        d = np.linalg.norm(self.positions[cands] - pred, axis=1)
         near = self._near(cands, sims, best, pred, deck)
         if near.any():
             self.misses = 0
-            ref = int(cands[near][np.argmin(d[near])]) if cfg.rerank else int(cands[0])
+            ref = int(cands[0])
+            if cfg.rerank:
+                agree = cands[near]
+                ref = int(agree[np.argmin(np.linalg.norm(self.positions[agree] - pred, axis=1))])
             return Selection(ref, deck, switched, True, True, list(reversed(self.history)))
         self.misses += 1
         if self.misses >= cfg.reset_frames:

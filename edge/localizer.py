@@ -75,15 +75,17 @@ class LocalizerConfig:
     reset_frames: int = TrackerConfig.reset_frames
     rerank: bool = TrackerConfig.rerank
     hold_deck: bool = TrackerConfig.hold_deck
-    place_radius_m: float = 3.0     # references closer than this to the top-1 are "the same place"
-    margin_full: float = 0.05       # similarity margin at which the confidence saturates
-    min_similarity: float = 0.2     # chosen reference's cosine below this: lost
-    lost_confidence: float = 0.05   # confidence below this: lost (strongly contradicted)
+    place_radius_m: float = TrackerConfig.place_radius_m
+    margin_full: float = TrackerConfig.margin_full
+    min_similarity: float = TrackerConfig.min_similarity
+    lost_confidence: float = TrackerConfig.lost_confidence
     ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
 
     def tracker(self) -> TrackerConfig:
         return TrackerConfig(self.deck_switch_frames, self.gate_m, self.sim_slack,
-                             self.reset_frames, self.rerank, self.hold_deck)
+                             self.reset_frames, self.rerank, self.hold_deck,
+                             self.place_radius_m, self.margin_full, self.min_similarity,
+                             self.lost_confidence)
 
 
 @dataclass
@@ -343,14 +345,15 @@ class Localizer:
         sel = self.tracker.select(top, top_sims)
         deck, switched, ref = sel.deck, sel.deck_switched, sel.ref
         sim = float(self._sims[ref])
-        # No reference of the held deck in the top-K: this frame contradicts the deck outright.
-        confidence = self._confidence(ref, top, top_sims) if sel.on_deck else 0.0
+        # the tracker's lost rule (no reference on the held deck, or another place clearly
+        # better, or a weak match); the same rule runs in `proteus-edge eval`
+        lost, confidence = self.tracker.lost(sel, top, top_sims)
         coarse = self.positions[ref]
 
         status = "coarse"
         position = coarse
         stage2_ms = None
-        if sim < cfg.min_similarity or confidence < cfg.lost_confidence:
+        if lost:
             status = "lost"
         elif sel.history is not None:
             t_s2 = time.perf_counter()
@@ -387,21 +390,6 @@ class Localizer:
                         "stage2": stage2_ms if stage2_ms is not None else 0.0,
                         "decide": (t4 - t3) * 1e3 - (stage2_ms or 0.0),
                         "localize": (t4 - t0) * 1e3})
-
-    def _confidence(self, ref: int, top: np.ndarray, top_sims: np.ndarray) -> float:
-        """Retrieval confidence: the margin of the chosen reference's similarity over the best
-        top-K reference of another place (farther than `place_radius_m`, or on another deck).
-        Margin 0 (a tie between two places) gives half the similarity, +margin_full or more the
-        similarity itself, -margin_full or less (another place clearly better) zero."""
-        cfg = self.config
-        d = np.hypot(*(self.positions[top] - self.positions[ref]).T)
-        other = (d > cfg.place_radius_m) | (self.deck_index[top] != self.deck_index[ref])
-        if other.any():
-            margin = float(self._sims[ref]) - float(top_sims[other][0])
-        else:
-            margin = cfg.margin_full     # every top-K reference is this place
-        return float(np.clip(0.5 + 0.5 * margin / cfg.margin_full, 0.0, 1.0) *
-                     np.clip(self._sims[ref], 0.0, 1.0))
 
     def _calibrated_confidence(self, ref: int, top_sims: np.ndarray, position, history) -> float:
         """P(error <= threshold) from the logistic model of model/confidence.py, on the cues

@@ -18,6 +18,9 @@ honest, with rules a robotics engineer can read and tune (numpy only; the edge r
   disagreeing frames in a row the track is dropped and restarts from retrieval.
 - start: a new track needs two consecutive coarse (retrieved) positions within `gate_m` of each
   other before stage 2 runs on them; otherwise the older one is discarded.
+- lost: the chosen reference's cosine below `min_similarity`, or its retrieval confidence (the
+  margin over the best top-K reference of another place) below `lost_confidence`, or no top-K
+  reference on the held deck: no stage 2, and the track is dropped (`lost`).
 """
 from __future__ import annotations
 
@@ -38,6 +41,10 @@ class TrackerConfig:
     # holding the deck on look-alikes also holds a track that started on the wrong deck.
     rerank: bool = False            # pick the agreeing reference nearest the prediction
     hold_deck: bool = False         # a look-alike whose list holds the track's place: no vote
+    place_radius_m: float = 3.0     # references closer than this to the top-1 are "the same place"
+    margin_full: float = 0.05       # similarity margin at which the confidence saturates
+    min_similarity: float = 0.2     # chosen reference's cosine below this: lost
+    lost_confidence: float = 0.05   # retrieval confidence below this: lost (strongly contradicted)
 
 
 class DeckVote:
@@ -146,6 +153,30 @@ class Tracker:
             return Selection(int(cands[0]), deck, switched, True, False, None, track_reset=True)
         return Selection(int(cands[0]), deck, switched, True, False,
                          list(reversed(self.history)))
+
+    def retrieval_confidence(self, sel: Selection, top: np.ndarray, top_sims: np.ndarray
+                             ) -> float:
+        """The margin of the chosen reference's similarity over the best top-K reference of
+        another place (farther than `place_radius_m`, or on another deck). Margin 0 (a tie
+        between two places) gives half the similarity, +margin_full or more the similarity
+        itself, -margin_full or less (another place clearly better) zero; 0 when no top-K
+        reference lies on the held deck."""
+        if not sel.on_deck:
+            return 0.0
+        cfg = self.config
+        ref_sim = float(top_sims[np.flatnonzero(top == sel.ref)[0]])
+        d = np.hypot(*(self.positions[top] - self.positions[sel.ref]).T)
+        other = (d > cfg.place_radius_m) | (self.deck_index[top] != self.deck_index[sel.ref])
+        margin = ref_sim - float(top_sims[other][0]) if other.any() else cfg.margin_full
+        return float(np.clip(0.5 + 0.5 * margin / cfg.margin_full, 0.0, 1.0) *
+                     np.clip(ref_sim, 0.0, 1.0))
+
+    def lost(self, sel: Selection, top: np.ndarray, top_sims: np.ndarray) -> tuple[bool, float]:
+        """(lost, retrieval confidence) for this frame's selection."""
+        cfg = self.config
+        conf = self.retrieval_confidence(sel, top, top_sims)
+        ref_sim = float(top_sims[np.flatnonzero(top == sel.ref)[0]])
+        return ref_sim < cfg.min_similarity or conf < cfg.lost_confidence, conf
 
     def _near(self, refs, sims, best: float, pred, deck) -> np.ndarray:
         """Which of `refs` (similarities `sims`) are on `deck`, within the gate of the

@@ -74,6 +74,23 @@ def closed_loop_val_error(model, norm, table, desc, feats) -> float:
     return float(summary["mean_over_decks"]["stage2_mean"])
 
 
+def rollout_errors(model, norm, table, desc, feats, rows, tracker_config=None) -> np.ndarray:
+    """`rows` (crops of one split, every yaw) walked in closed loop as the device does, each
+    (scene, yaw) in frame order, the database being the same rows minus the query crop itself:
+    the estimate's error vector (estimate - truth, metres) per row. Stage-2 training feeds
+    these back as history errors (its own mistakes, DAgger-style)."""
+    top, sims = metrics.retrieve(desc[rows], desc[rows], k=6)
+    first = np.argsort(top == np.arange(len(rows))[:, None], axis=1, kind="stable")[:, :5]
+    top, sims = np.take_along_axis(top, first, 1), np.take_along_axis(sims, first, 1)
+    yaw = table.yaw[rows]
+    seq = np.char.add(np.char.add(table.scene[rows].astype(str), "/"), yaw.astype(str))
+    model.eval()
+    cl = closed_loop(Stage2Runner.from_model(model, norm), feats[rows], yaw, seq,
+                     table.index[rows], top, sims, table.xy[rows], table.deck[rows], feats[rows],
+                     yaw, tracker_config)
+    return cl["est"] - table.xy[rows]
+
+
 def _errors(est: dict[str, np.ndarray], gt: np.ndarray) -> dict[str, np.ndarray]:
     return {k: np.linalg.norm(v - gt, axis=1) for k, v in est.items()}
 
@@ -82,12 +99,13 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
                 tracker_config=None):
     """Walk every sequence in order as the device does: edge.tracker picks the reference and
     keeps the history (the system's own estimates); sequences step in lockstep so stage 2 runs
-    batched. Before a track holds two estimates the output is the reference's position (coarse).
+    batched. Before a track holds two estimates the output is the reference's position (coarse);
+    a lost frame (the tracker's rule) gives the reference's position and drops the track.
     """
     n = len(q_feat)
     est = db_xy[top[:, 0]].copy()
     pinit, extrap, r1_xy = est.copy(), est.copy(), est.copy()
-    coarse, consistent = np.ones(n, bool), np.zeros(n, bool)
+    coarse, consistent, lost = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, bool)
     deck = db_deck[top[:, 0]].copy()
     hist = np.stack([est, est], 1)
     wts = np.full((n, 3), 1.0)
@@ -101,7 +119,8 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
             sel = tr.select(top[i], sims[i])
             est[i] = pinit[i] = extrap[i] = r1_xy[i] = db_xy[sel.ref]
             consistent[i], deck[i] = sel.consistent, sel.deck
-            if sel.history is not None:
+            lost[i] = tr.lost(sel, top[i], sims[i])[0]
+            if sel.history is not None and not lost[i]:
                 run.append((i, tr, sel))
         if run:
             idx = np.array([i for i, _, _ in run])
@@ -115,10 +134,10 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
             est[idx], pinit[idx], wts[idx], hist[idx] = pos, pin, w, pr[:, 1:]
             extrap[idx] = 2 * pr[:, 1] - pr[:, 2]
             coarse[idx] = False
-        for i, tr in live:
-            tr.update(q_feat[i], est[i], float(q_yaw[i]))
+        for i, tr in live:     # a lost frame drops the track, as on the device
+            tr.update(q_feat[i], est[i], float(q_yaw[i]), keep=not lost[i])
     return {"est": est, "pinit": pinit, "extrap": extrap, "coarse": coarse, "wts": wts,
-            "hist": hist, "consistent": consistent, "r1_xy": r1_xy, "deck": deck}
+            "hist": hist, "consistent": consistent, "r1_xy": r1_xy, "deck": deck, "lost": lost}
 
 
 def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
@@ -227,6 +246,7 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None
     summary["n_confirmed"] = int((consistent & ~coarse).sum())   # stage 2 on an agreeing track
     if protocol != "xhz":
         summary["deck_right"] = round(100.0 * float((cl["deck"] == q_deck).mean()), 2)
+        summary["n_lost"] = int(cl["lost"].sum())
         summary["over_time"] = {k: metrics.quarter_errors(order, seq, errs[k]) for k in errs}
     per = {"deck": q_deck, "seq": seq, "order": order, "err": errs, "sims": sims, "hit1": hit1,
            "coarse": coarse, "r1_xy": r1_xy, "hist": hist, "est": est, "pinit": pinit,

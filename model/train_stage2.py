@@ -9,6 +9,9 @@ Tuple roles (matching inference, where r1 is retrieved and r2, r3 are the two pr
       "retrieval"  drawn from the real stage-1 top-K of the query crop over the survey's train
                    crops (the query crop itself excluded), wrong ones included (beyond paper)
       "mixed"      either, 50/50 per sample
+      "tracker"    the best of the stage-1 top-K on the query's deck (what edge.tracker hands
+                   stage 2 on the device), a uniform top-K pick (wrong ones) with
+                   probability `r1_random` (beyond paper)
 History noise (beyond paper, `history_noise` metres): p_r2, p_r3 moved by a common Gaussian offset
 plus jitter, scaled per tuple up to `history_noise`, because on the device those are the
 system's own estimates, not ground truth.
@@ -37,10 +40,14 @@ STAGE2_DEFAULTS = {
     "lambda_abs": 1.0, "lambda_geo": 0.2, "lambda_cons": 0.3, "rho": 0.1,
     # history noise (metres, beyond paper): on the demo vessel, 3 epochs, closed-loop stage-2
     # mean 1.84 / 1.38 / 1.18 m at 0 / 1 / 2 m (true-history xhz 0.37 / 0.55 / 0.77 m)
-    "r1_source": "retrieval", "topk": 5, "history_noise": 2.0, "seed": 0,
+    "r1_source": "retrieval", "topk": 5, "r1_random": 0.5, "history_noise": 2.0, "seed": 0,
     # the best epoch by the val split walked as on the device ("closed-loop") or with the
     # paper's true history ("true-history")
     "select_on": "closed-loop",
+    # history errors: "noise" (the synthetic offsets above) or "rollout": from epoch 2 on, a
+    # `rollout_share` of tuples get the errors the model itself made walking the train split in
+    # closed loop the epoch before (DAgger-style; beyond paper), the rest the synthetic noise
+    "history": "noise", "rollout_share": 0.5,
     # CPU default: an epoch is a random subset of this many tuples (bounded time on 2 cores);
     # None = every tuple every epoch, as the paper.
     "tuples_per_epoch": 1600,
@@ -78,9 +85,12 @@ class TupleSampler:
         self.q = np.flatnonzero(ok)
         self.r2, self.r3, self.r_t3 = p1[self.q], p2[self.q], p3[self.q]
         self.topk = None
-        if cfg["r1_source"] in ("retrieval", "mixed"):
+        if cfg["r1_source"] in ("retrieval", "mixed", "tracker"):
             db = np.flatnonzero(table.split == "train")
             self.topk = retrieval_topk(desc, self.q, db, cfg["topk"])
+            # the tracker's pick: the best reference on the (held) deck, else the top-1
+            on = table.deck[self.topk] == table.deck[self.q][:, None]
+            self.on_deck = self.topk[np.arange(len(self.q)), np.where(on.any(1), on.argmax(1), 0)]
 
     def __len__(self) -> int:
         return len(self.q)
@@ -90,6 +100,10 @@ class TupleSampler:
         tuple_r1 = np.where(self.r_t3[sel] >= 0, self.r_t3[sel], self.r2[sel])
         if src == "tuple":
             return tuple_r1
+        uniform = self.topk[sel, rng.integers(0, self.topk.shape[1], len(sel))]
+        if src == "tracker":
+            return np.where(rng.random(len(sel)) < self.cfg["r1_random"], uniform,
+                            self.on_deck[sel])
         # top-1 half of the time, else uniform among the top-K: wrong retrievals included
         pick = np.where(rng.random(len(sel)) < 0.5, 0, rng.integers(0, self.topk.shape[1], len(sel)))
         retr = self.topk[sel, pick]
@@ -98,9 +112,9 @@ class TupleSampler:
         return retr
 
 
-def make_batch(table, feats, norm, q, r1, r2, r3, noise_m=0.0, rng=None):
+def make_batch(table, feats, norm, q, r1, r2, r3, noise_m=0.0, rng=None, hist_err=None):
     xy = table.xy
-    hist = np.stack([xy[r2], xy[r3]], axis=1)
+    true_hist = hist = np.stack([xy[r2], xy[r3]], axis=1)
     if noise_m > 0:
         # A closed-loop history is the system's own estimates: off by a common offset that
         # varies slowly (both frames alike), plus a little jitter. Each tuple draws its own
@@ -109,6 +123,9 @@ def make_batch(table, feats, norm, q, r1, r2, r3, noise_m=0.0, rng=None):
         offset = rng.normal(0, 1, (len(hist), 1, 2))
         jitter = rng.normal(0, 0.25, hist.shape)
         hist = hist + scale * (offset + jitter)
+    if hist_err is not None:    # the model's own closed-loop errors where given (not NaN)
+        own = np.isfinite(hist_err).all(axis=(1, 2))
+        hist = np.where(own[:, None, None], true_hist + np.nan_to_num(hist_err), hist)
     pos = np.concatenate([xy[r1][:, None], hist], axis=1)
     az = np.stack([table.yaw[q], table.yaw[r1], table.yaw[r2], table.yaw[r3]], 1)
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)
@@ -165,8 +182,17 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
     report = {"cfg": cfg, "tuples": len(sampler), "loss_by_epoch": [], "val_mean_m_by_epoch": [],
               "val_true_history_mean_m_by_epoch": []}
     best = (float("inf"), None, 0)
+    train_rows = np.flatnonzero(table.split == "train")
+    own_err = None          # per table row: the last rollout's error (history="rollout")
     t0 = time.time()
     for epoch in range(1, cfg["epochs"] + 1):
+        if cfg["history"] == "rollout" and epoch > 1:
+            from proteus_edge.model.evaluate import rollout_errors
+            own_err = np.full((len(table), 2), np.nan)
+            own_err[train_rows] = rollout_errors(model, norm, table, desc, feats, train_rows)
+            e = np.linalg.norm(own_err[train_rows], axis=1)
+            log(f"stage 2 rollout on train: mean error {e.mean():.2f} m, p90 "
+                f"{np.quantile(e, 0.9):.2f} m")
         model.train()
         order = rng.permutation(len(sampler))[:per_epoch]
         losses = []
@@ -174,9 +200,13 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
                           description=f"stage 2 epoch {epoch}/{cfg['epochs']}"):
             sel = order[s:s + cfg["batch"]]
             r1 = sampler.r1(rng, sel)
+            hist_err = None
+            if own_err is not None:
+                hist_err = np.stack([own_err[sampler.r2[sel]], own_err[sampler.r3[sel]]], 1)
+                hist_err[rng.random(len(sel)) >= cfg["rollout_share"]] = np.nan
             fq, fr, pr, az, gt = make_batch(table, feats, norm, sampler.q[sel], r1,
                                             sampler.r2[sel], sampler.r3[sel],
-                                            cfg["history_noise"], rng)
+                                            cfg["history_noise"], rng, hist_err)
             pred, _, _ = model(fq, fr, pr, az)
             loss, _ = stage2_loss(pred, gt, pr, cfg["lambda_abs"], cfg["lambda_geo"],
                                   cfg["lambda_cons"], cfg["rho"])

@@ -94,3 +94,28 @@ def test_look_alikes_on_another_deck_do_not_flip_a_confirmed_track():
     # the same frames without the track's place on the list do switch the deck
     sels = [step(tr, [30 + k, 15], [0.90, 0.70]) for k in range(3)]
     assert sels[-1].deck_switched and sels[-1].deck == 2
+
+
+def test_lost_rule_margin_deck_and_similarity():
+    tr = Tracker(POS, DECK, TrackerConfig(deck_switch_frames=3))
+    sel = tr.select(np.array([2, 3]), np.array([0.9, 0.89]))      # one place: full margin
+    lost, conf = tr.lost(sel, np.array([2, 3]), np.array([0.9, 0.89]))
+    assert not lost and np.isclose(conf, 0.9)
+    # a tie with another place (12 m away) gives half the similarity: not lost
+    top, sims = np.array([2, 14]), np.array([0.9, 0.9])
+    lost, conf = tr.lost(tr.select(top, sims), top, sims)
+    assert not lost and np.isclose(conf, 0.45)
+    # the held deck (1) only third, the other deck clearly better: the held-deck reference is
+    # strongly contradicted -> lost
+    top, sims = np.array([22, 23, 2]), np.array([0.95, 0.94, 0.80])
+    sel = tr.select(top, sims)
+    assert sel.ref == 2 and sel.deck == 1
+    assert tr.lost(sel, top, sims) == (True, 0.0)
+    # no reference on the held deck at all -> lost
+    top, sims = np.array([22, 23]), np.array([0.95, 0.94])
+    sel = tr.select(top, sims)
+    assert not sel.on_deck and tr.lost(sel, top, sims)[0]
+    # a weak match is lost whatever the margin
+    weak = Tracker(POS, DECK, TrackerConfig(min_similarity=0.5))
+    top, sims = np.array([5]), np.array([0.3])
+    assert weak.lost(weak.select(top, sims), top, sims)[0]

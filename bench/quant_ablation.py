@@ -31,6 +31,7 @@ from proteus_edge.export.quantize import QuantSettings
 from proteus_edge.report import progress, write_json
 
 SETTINGS = {
+    "default": QuantSettings(),
     "minmax_pc": QuantSettings(float_first_convs=0),
     "per_tensor": QuantSettings(per_channel=False, float_first_convs=0),
     "reduce_range": QuantSettings(reduce_range=True, float_first_convs=0),
@@ -42,6 +43,11 @@ SETTINGS = {
     "float_stem_dw0": QuantSettings(float_first_convs=2),
     "float_head": QuantSettings(exclude=("/backbone/conv_head/",), float_first_convs=0),
     "percentile_float_stem": QuantSettings(method="percentile", float_first_convs=1),
+    # int8 stem without the input fold / channel pad (ORT's im2col path for 3 channels)
+    "int8_stem_unfolded": QuantSettings(float_first_convs=0, fold_input=False),
+    # the tail after the last Conv quantized like the rest (the default before float_tail)
+    "quantized_tail": QuantSettings(float_first_convs=0, float_tail=False),
+    "float_stem_quantized_tail": QuantSettings(float_first_convs=1, float_tail=False),
 }
 STAGE2_SETTINGS = {
     "minmax": QuantSettings(method="minmax"),

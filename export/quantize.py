@@ -34,12 +34,33 @@ class QuantSettings:
     exclude: tuple[str, ...] = ()          # node names (or name prefixes) kept in float
     exclude_op_types: tuple[str, ...] = ()  # e.g. ("Sigmoid",)
     only_prefixes: tuple[str, ...] = ()     # quantize only nodes whose name starts so
-    # The first N Conv nodes kept in float. 1 (the stem) by default: measured by
-    # bench/quant_ablation.py on the demo vessel (2 shared cores, load 6-9, 1 thread):
-    # fp32 31.3 ms; all-int8 18.1 ms (1.73x), R@1 60.9 vs 60.0, stage-2 mean +5.6 %;
-    # float stem 17.9 ms (1.75x), R@1 60.2, stage-2 mean +3.0 % (inside the 5 % default).
-    # The 3-channel stem is slower in int8 than in fp32 (ORT profile 1.4 vs 0.75 ms).
+    # The first N Conv nodes kept in float. 1 (the stem) by default. bench/quant_ablation.py
+    # on the demo vessel (models-demo-7; 1 thread pinned to core 1 while the other core
+    # trained, load 1.7-2.2; fp32 17.5 ms): float stem 9.5 ms (1.84x), R@1 60.5 vs 60.0,
+    # stage-2 mean +2.9 %; int8 stem with fold_input 8.9 ms (1.97x; 2.03x with the old
+    # quantized tail) but stage-2 mean +6.6 % (over the 5 % default; +5.6..6.8 % in every
+    # int8-stem run); int8 stem without the fold 10.0 ms (1.76x: ORT's im2col path for 3
+    # input channels). Stem, first depthwise and first pointwise in float (3): R@1 -2.5,
+    # stage-2 +6.1 % in a full export, so not better either.
     float_first_convs: int = 1
+    # Everything after the last Conv (GeM pooling, the stage-2 feature's max/mean, the L2
+    # normalization) stays float: those tensors are small, so int8 saves no time there
+    # (ORT profile: same tail time), and with the L2 norm computed from requantized squares
+    # the descriptors were not unit length (the contract says L2-normalized). R@1 and
+    # stage-2 are unchanged within the ablation's noise. Two exceptions, for speed: the
+    # projection Gemm keeps its integer matmul with a float output (QGemm), and GeM's
+    # clamp(min=eps) (with the Reshape before it) stays quantized: its 8-bit output turns
+    # the clamped zeros back into exact zeros, and ORT's Pow is ~2x slower on eps than on 0.
+    float_tail: bool = True
+    # With the stem in int8 (float_first_convs=0): a scalar input normalization (x - m) / s is
+    # folded into the input's QuantizeLinear (the Sub and Div disappear, the quantized values
+    # are those of the normalized input at a step of m/s over an integer), and the stem's
+    # 3 input channels are padded with a zero-weight 4th so that ONNX Runtime runs its
+    # symmetric indirect conv kernel (it needs input channels % 4 == 0) instead of im2col +
+    # GEMM over K=27 (stem 0.6 vs 1.2 ms in the ORT profile). The pad is exact; the fold
+    # moves the input's step to the nearest one with m/s a whole number of steps (1/127 vs
+    # the calibrated 1/127.5 for m = s = 0.5).
+    fold_input: bool = True
     activation: str = "u8"                  # u8 (U8S8, the x86 VNNI fast path) or s8 (S8S8)
     activation_symmetric: bool = False
     quant_format: str = "qdq"               # qdq or qoperator (QLinearConv in the file)
@@ -156,11 +177,130 @@ def calibrate(model_path: Path, calibration, settings: QuantSettings, cache_path
     return Path(cache_path)
 
 
+def tail_nodes(graph) -> list:
+    """The nodes after the last Conv, less the activation fused into that Conv."""
+    last = max((i for i, n in enumerate(graph.node) if n.op_type == "Conv"), default=None)
+    if last is None:
+        return []
+    tail = list(graph.node[last + 1:])
+    conv_out = graph.node[last].output[0]
+    return [n for n in tail if not (n.op_type in ("Clip", "Relu") and n.input[0] == conv_out)]
+
+
+# Tail ops that stay quantized: the projection (integer matmul, float output) and pure data
+# movement, which ORT runs on the 8-bit tensor directly.
+_TAIL_KEPT_INT8 = ("Gemm", "Reshape", "Flatten", "Squeeze", "Unsqueeze", "Transpose")
+
+
 def _excluded_nodes(graph, settings: QuantSettings) -> list[str]:
     names = [n.name for n in graph.node if n.name.startswith(settings.exclude)]
     names += [n.name for n in graph.node if n.op_type in settings.exclude_op_types]
     names += [n.name for n in graph.node if n.op_type == "Conv"][:settings.float_first_convs]
+    if settings.float_tail:
+        pow_inputs = {n.input[0] for n in graph.node if n.op_type == "Pow"}
+        names += [n.name for n in tail_nodes(graph) if n.op_type not in _TAIL_KEPT_INT8
+                  and not (n.op_type in ("Clip", "Relu") and n.output[0] in pow_inputs)]
     return sorted(set(names))
+
+
+def fold_input_quantization(model) -> bool:
+    """Rewrites input -> Sub(m) -> Div(s) -> QuantizeLinear -> DequantizeLinear -> Conv (the
+    quantized stem) as input -> QuantizeLinear' -> [Pad channels] -> DequantizeLinear' -> Conv.
+
+    With the normalized input quantized at step q and zero point z, x_n = (x - m)/s quantizes
+    to round(x/(s q) - m/(s q)) + z. Choosing q so that K = m/(s q) is an integer (the finest
+    such step at or above the calibrated one, so the calibrated range still fits) makes that
+    round(x/(s q)) + (z - K): one QuantizeLinear of the raw input, and DequantizeLinear(step
+    q, zero point z) gives x_n back on the same grid. The stem's weights get zero input channels up to a multiple of 4 and the
+    quantized input a matching zero-padded channel. Returns False (graph untouched) when the
+    pattern is not there (per-channel normalization, float stem, no Conv)."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    init = {t.name: t for t in g.initializer}
+    consumers: dict[str, list] = {}
+    for n in g.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    producer = {o: n for n in g.node for o in n.output}
+
+    def only(name, op):
+        c = consumers.get(name, [])
+        return c[0] if len(c) == 1 and c[0].op_type == op else None
+
+    def scalar(name):
+        if name not in init:
+            return None
+        a = numpy_helper.to_array(init[name]).astype(np.float64).ravel()
+        return float(a[0]) if a.size and np.all(a == a[0]) else None
+
+    if len(g.input) != 1:
+        return False
+    sub = only(g.input[0].name, "Sub")
+    div = sub and only(sub.output[0], "Div")
+    q = div and only(div.output[0], "QuantizeLinear")
+    dq = q and only(q.output[0], "DequantizeLinear")
+    conv = dq and only(dq.output[0], "Conv")
+    if not conv or sub.input[0] != g.input[0].name:
+        return False
+    m, s = scalar(sub.input[1]), scalar(div.input[1])
+    step, zero = scalar(q.input[1]), scalar(q.input[2])
+    if m is None or not s or s <= 0 or step is None or zero is None \
+            or init[q.input[2]].data_type != onnx.TensorProto.UINT8:
+        return False
+    # The calibrated range, widened to hold the raw input's 0 (normalized: -m/s), then the
+    # coarsest-or-equal step at which -m/s is a whole number of steps.
+    lo = min((0 - zero) * step, -m / s)
+    hi = max((255 - zero) * step, -m / s)
+    k = int(np.floor(abs(m) / s / ((hi - lo) / 255)))
+    if k < 1:
+        return False
+    new_step = abs(m) / s / k
+    new_zero = int(round(-lo / new_step))
+    z_in = new_zero - int(np.sign(m)) * k
+    if not (0 <= new_zero <= 255 and 0 <= z_in <= 255):
+        return False
+    # The weights: a DequantizeLinear of an int8 initializer, [Cout, Cin, kh, kw].
+    wdq = producer.get(conv.input[1])
+    if wdq is None or wdq.op_type != "DequantizeLinear" or wdq.input[0] not in init:
+        return False
+    w = numpy_helper.to_array(init[wdq.input[0]])
+    pad = -w.shape[1] % 4
+    zdt = np.uint8
+    name = g.input[0].name
+    new_init = [numpy_helper.from_array(np.array(new_step * s, np.float32), f"{name}_quant_scale"),
+                numpy_helper.from_array(np.array(z_in, zdt), f"{name}_quant_zero_point"),
+                numpy_helper.from_array(np.array(new_step, np.float32), f"{name}_stem_scale"),
+                numpy_helper.from_array(np.array(new_zero, zdt), f"{name}_stem_zero_point")]
+    q.input[:] = [name, f"{name}_quant_scale", f"{name}_quant_zero_point"]
+    dq.input[1:] = [f"{name}_stem_scale", f"{name}_stem_zero_point"]
+    nodes = [n for n in g.node if n is not sub and n is not div]
+    if pad:
+        w = np.concatenate([w, np.zeros((w.shape[0], pad) + w.shape[2:], w.dtype)], 1)
+        init[wdq.input[0]].CopyFrom(numpy_helper.from_array(w, wdq.input[0]))
+        rank = len(w.shape)
+        pads = np.zeros(2 * rank, np.int64)
+        pads[rank + 1] = pad                                # after the last input channel
+        new_init += [numpy_helper.from_array(pads, f"{name}_channel_pads"),
+                     numpy_helper.from_array(np.array(z_in, zdt), f"{name}_channel_pad_value")]
+        padded = f"{q.output[0]}_channels_padded"
+        pad_node = helper.make_node("Pad", [q.output[0], f"{name}_channel_pads",
+                                            f"{name}_channel_pad_value"], [padded],
+                                    name=f"{name}_channel_pad", mode="constant")
+        dq.input[0] = padded
+        nodes.insert(nodes.index(q) + 1, pad_node)
+    used = {i for n in nodes for i in n.input}
+    kept = [t for t in g.initializer if t.name in used]
+    del g.initializer[:]
+    g.initializer.extend(kept + new_init)
+    del g.node[:]
+    g.node.extend(nodes)
+    stale = {sub.output[0], div.output[0]}
+    keep_vi = [v for v in g.value_info if v.name not in stale and v.name != dq.output[0]]
+    del g.value_info[:]
+    g.value_info.extend(keep_vi)
+    return True
 
 
 def quantize_model(fp32_path: Path, int8_path: Path, calibration: dict[str, np.ndarray] | np.ndarray | None,
@@ -182,6 +322,9 @@ def quantize_model(fp32_path: Path, int8_path: Path, calibration: dict[str, np.n
 
     method = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
               "percentile": CalibrationMethod.Percentile}[settings.method]
+    extra = {"ActivationSymmetric": settings.activation_symmetric}
+    if settings.float_tail and tail_nodes(graph):
+        extra["OpTypesToExcludeOutputQuantization"] = ["Gemm"]   # QGemm with a float output
     with tempfile.TemporaryDirectory(prefix="proteus-quant-") as tmp:
         if ranges is None:
             ranges = calibrate(fp32_path, calibration, settings, Path(tmp) / "ranges.json",
@@ -192,7 +335,12 @@ def quantize_model(fp32_path: Path, int8_path: Path, calibration: dict[str, np.n
                         reduce_range=settings.reduce_range, calibrate_method=method,
                         nodes_to_exclude=_excluded_nodes(graph, settings),
                         nodes_to_quantize=only, calibration_cache_path=str(ranges),
-                        extra_options={"ActivationSymmetric": settings.activation_symmetric})
+                        extra_options=extra)
+        if settings.fold_input and settings.float_first_convs == 0 \
+                and settings.activation == "u8" and not settings.activation_symmetric:
+            model = onnx.load(str(int8_path))
+            if fold_input_quantization(model):
+                onnx.save(model, str(int8_path))
     return Path(int8_path)
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -68,8 +68,8 @@ def limit_blas_threads(n: int) -> bool:
 @dataclass
 class LocalizerConfig:
     top_k: int = 5
-    deck_switch_frames: int = 3     # consecutive frames voting for another deck before it flips
     # the tracker's rules (edge/tracker.py, where the defaults are explained)
+    deck_switch_frames: int = TrackerConfig.deck_switch_frames
     gate_m: float = TrackerConfig.gate_m
     sim_slack: float = TrackerConfig.sim_slack
     reset_frames: int = TrackerConfig.reset_frames
@@ -82,10 +82,7 @@ class LocalizerConfig:
     ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
 
     def tracker(self) -> TrackerConfig:
-        return TrackerConfig(self.deck_switch_frames, self.gate_m, self.sim_slack,
-                             self.reset_frames, self.rerank, self.hold_deck,
-                             self.place_radius_m, self.margin_full, self.min_similarity,
-                             self.lost_confidence)
+        return TrackerConfig(**{f.name: getattr(self, f.name) for f in fields(TrackerConfig)})
 
 
 @dataclass

@@ -46,7 +46,12 @@ STAGE2_DEFAULTS = {
     "select_on": "closed-loop",
     # history errors: "noise" (the synthetic offsets above) or "rollout": from epoch 2 on, a
     # `rollout_share` of tuples get the errors the model itself made walking the train split in
-    # closed loop the epoch before (DAgger-style; beyond paper), the rest the synthetic noise
+    # closed loop the epoch before (DAgger-style; beyond paper), the rest the synthetic noise.
+    # Neither "rollout" nor r1_source "tracker" is the default: measured with
+    # bench/stage2_seeds.py-style runs on the demo vessel (3 epochs, test split, mean over
+    # seeds), closed-loop stage-2 mean: default 1.29 m (4 seeds, 1.18-1.36), rollout 1.33 m
+    # (3 seeds), tracker r1 (r1_random 0.2) 1.24 m (3 seeds) but true-history xhz 2.2 m vs
+    # 0.82 m (it collapses to p_init). Seed spread exceeds every difference.
     "history": "noise", "rollout_share": 0.5,
     # CPU default: an epoch is a random subset of this many tuples (bounded time on 2 cores);
     # None = every tuple every epoch, as the paper.

@@ -1,0 +1,113 @@
+"""Stage-2 variants over several training seeds, side by side: the paper's ablations and the
+training options, each trained on one shared stage 1 and scored under `xhz` and `closed-loop`.
+
+    python bench/stage2_seeds.py [--data .cache/vessel-demo-7] [--models .cache/models-demo-7]
+        [--variants full,geo,loc,azi] [--seeds 3] [--epochs 3] [--json PATH]
+
+One seed's stage-2 figure moves by tens of percent on the demo vessel (208 test queries, a
+3-epoch CPU schedule), so an ordering of variants is only read from means over seeds. A
+variant is an ablation name (geo, loc, azi), `full`, or `name=JSON` with stage-2 config
+overrides, e.g. `rollout={"history": "rollout"}`. The stage-1 model of --models is used as it
+is (its features through the frozen-activation cache)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ABLATIONS = ("geo", "loc", "azi")
+
+
+def parse_variant(text: str) -> tuple[str, dict]:
+    if "=" in text:
+        name, cfg = text.split("=", 1)
+        return name, json.loads(cfg)
+    if text == "full":
+        return text, {}
+    if text in ABLATIONS:
+        return f"w/o {text}", {"ablate": text}
+    raise SystemExit(f"stage2_seeds: unknown variant {text!r} (full, geo, loc, azi or name=JSON)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, default=Path(".cache/vessel-demo-7"))
+    ap.add_argument("--models", type=Path, default=Path(".cache/models-demo-7"))
+    ap.add_argument("--variants", default="full,geo,loc,azi",
+                    help="comma-separated; at most one name=JSON variant, the last one")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--cache", type=Path, default=None, help="frozen-activation cache")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    if not (args.models / "stage1.json").is_file():
+        sys.exit(f"stage2_seeds: {args.models} has no stage 1 (run `make demo` or "
+                 "`proteus-edge train` first)")
+    parts = args.variants.split(",")
+    first_json = next((i for i, p in enumerate(parts) if "=" in p), len(parts))
+    parts = parts[:first_json] + ([",".join(parts[first_json:])] if first_json < len(parts) else [])
+    variants = [parse_variant(p) for p in parts]
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from proteus_edge.calib.ship import CoordNorm
+    from proteus_edge.model import evaluate as E
+    from proteus_edge.model.data import crop_table, load_survey
+    from proteus_edge.model.encode import DEFAULT_CACHE
+    from proteus_edge.model.train import survey_features
+    from proteus_edge.model.train_stage2 import train_stage2
+    from proteus_edge.report import progress, write_json
+
+    ds = load_survey(args.data)
+    table = crop_table(ds)
+    desc, feats = survey_features(args.models, ds, table, args.cache or DEFAULT_CACHE)
+    norm = CoordNorm.fit(np.array([[f.x, f.y] for f in ds.frames()]))
+    Q = E.survey_queries(table, desc, feats, "test")
+    runs = []
+    jobs = [(name, cfg, seed) for name, cfg in variants for seed in range(args.seeds)]
+    for name, cfg, seed in progress(jobs, total=len(jobs), description="stage-2 variants"):
+        t0 = time.time()
+        model, rep = train_stage2(table, desc, feats, norm,
+                                  cfg | {"epochs": args.epochs, "seed": seed}, log=lambda *a: None)
+        row = {"variant": name, "seed": seed, "train_s": round(time.time() - t0, 1),
+               "best_epoch": rep["best_epoch"]}
+        runner = E.Stage2Runner.from_model(model, norm)
+        for protocol in ("xhz", "closed-loop"):
+            s, _ = E.score(protocol, table, feats, runner, Q)
+            m = s["mean_over_decks"]
+            row[protocol] = {k: m[k] for k in ("stage1_mean", "stage2_mean", "stage2_p90",
+                                               "pinit_mean", "extrap_mean")}
+            if protocol == "closed-loop":
+                row[protocol]["last_first"] = s["over_time"]["stage2"]["ratio_last_first"]
+        runs.append(row)
+
+    summary = {}
+    for name, _ in variants:
+        rows = [r for r in runs if r["variant"] == name]
+        entry = {}
+        for protocol in ("xhz", "closed-loop"):
+            for key in rows[0][protocol]:
+                v = np.array([r[protocol][key] for r in rows])
+                entry[f"{protocol}/{key}"] = {"mean": float(v.mean()), "min": float(v.min()),
+                                              "max": float(v.max())}
+        summary[name] = entry
+    print(f"{'variant':16s} {'xhz stage-2':>20s} {'closed-loop stage-2':>22s} "
+          f"{'closed-loop p_init':>20s}   (mean over {args.seeds} seeds [min, max], metres)")
+    for name, e in summary.items():
+        cell = lambda k: f"{e[k]['mean']:.3f} [{e[k]['min']:.2f}, {e[k]['max']:.2f}]"
+        print(f"{name:16s} {cell('xhz/stage2_mean'):>20s} {cell('closed-loop/stage2_mean'):>22s} "
+              f"{cell('closed-loop/pinit_mean'):>20s}")
+    write_json(args.json, {"data": str(args.data), "models": str(args.models),
+                           "epochs": args.epochs, "seeds": args.seeds, "runs": runs,
+                           "summary": summary})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

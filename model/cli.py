@@ -27,9 +27,12 @@ def register(sub) -> None:
     p.add_argument("--paper-schedule", action="store_true",
                    help="stage 2 with the paper's 300 epochs, lr 2e-5, 30 warm-up epochs")
     p.add_argument("--ablate", choices=("geo", "loc", "azi"), help="paper's ablation variants")
-    p.add_argument("--r1-source", choices=("tuple", "retrieval", "mixed"),
+    p.add_argument("--r1-source", choices=("tuple", "retrieval", "mixed", "tracker"),
                    help="stage-2 training r1: the paper's 4-frame tuple, real stage-1 top-K "
-                        "(default) or both")
+                        "(default), both, or the tracker's pick (best top-K on the deck)")
+    p.add_argument("--history", choices=("noise", "rollout"),
+                   help="stage-2 training history errors: synthetic noise (default) or also the "
+                        "model's own closed-loop errors on the train split (DAgger-style)")
     p.add_argument("--history-noise", type=float,
                    help="scale (m) of the offset put on the previous-frame positions in training "
                         "(default 2; 0 = the paper's true history)")
@@ -64,7 +67,7 @@ def _train(args: argparse.Namespace) -> int:
             s1[key] = val
     s2 = {"ablate": args.ablate, "seed": args.seed}
     for key, val in (("epochs", args.epochs), ("lr", args.lr), ("r1_source", args.r1_source),
-                     ("history_noise", args.history_noise),
+                     ("history_noise", args.history_noise), ("history", args.history),
                      ("tuples_per_epoch", None if args.tuples_per_epoch is None
                       else (args.tuples_per_epoch or None))):
         if val is not None:

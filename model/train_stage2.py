@@ -40,7 +40,7 @@ STAGE2_DEFAULTS = {
     "lambda_abs": 1.0, "lambda_geo": 0.2, "lambda_cons": 0.3, "rho": 0.1,
     # history noise (metres, beyond paper): on the demo vessel, 3 epochs, closed-loop stage-2
     # mean 1.84 / 1.38 / 1.18 m at 0 / 1 / 2 m (true-history xhz 0.37 / 0.55 / 0.77 m)
-    "r1_source": "retrieval", "topk": 5, "r1_random": 0.5, "history_noise": 2.0, "seed": 0,
+    "r1_source": "retrieval", "topk": 5, "r1_random": 0.2, "history_noise": 2.0, "seed": 0,
     # the best epoch by the val split walked as on the device ("closed-loop") or with the
     # paper's true history ("true-history")
     "select_on": "closed-loop",

@@ -7,7 +7,7 @@ stage-2 mean change on the paper's test protocol, with the map encoded by each q
         --json bench/results/quant_ablation.json [--settings base,per_tensor,...] [--stage2]
 
 Every setting is calibrated on the same survey crops as `proteus-edge export` (train split,
-rng 0). Calibrations are shared between settings that differ only after calibration (weights,
+rng 0; --calib-seed N draws another subset of the same size, to measure the noise). Calibrations are shared between settings that differ only after calibration (weights,
 reduce_range, excluded nodes) and kept under --cache with the map encodings, so a rerun
 recomputes only what changed. Latency: all models timed in interleaved rounds so they see the
 same machine load; the machine's load average is written beside the figures. Accuracy is scored
@@ -30,24 +30,31 @@ import numpy as np
 from proteus_edge.export.quantize import QuantSettings
 from proteus_edge.report import progress, write_json
 
+# Each setting spells out its calibration, so a change of QuantSettings' defaults does not
+# change what the names below measure.
+MINMAX = QuantSettings(method="minmax", float_first_convs=0)
+PERCENTILE = replace(MINMAX, method="percentile", percentile=99.999)
 SETTINGS = {
     "default": QuantSettings(),
-    "minmax_pc": QuantSettings(float_first_convs=0),
-    "per_tensor": QuantSettings(per_channel=False, float_first_convs=0),
-    "reduce_range": QuantSettings(reduce_range=True, float_first_convs=0),
-    "percentile": QuantSettings(method="percentile", float_first_convs=0),
-    "entropy": QuantSettings(method="entropy", calib_bins=512, float_first_convs=0),
-    "s8s8": QuantSettings(activation="s8", activation_symmetric=True, float_first_convs=0),
-    "qoperator": QuantSettings(quant_format="qoperator", float_first_convs=0),
-    "float_stem": QuantSettings(float_first_convs=1),
-    "float_stem_dw0": QuantSettings(float_first_convs=2),
-    "float_head": QuantSettings(exclude=("/backbone/conv_head/",), float_first_convs=0),
-    "percentile_float_stem": QuantSettings(method="percentile", float_first_convs=1),
+    "minmax_pc": MINMAX,
+    "per_tensor": replace(MINMAX, per_channel=False),
+    "reduce_range": replace(MINMAX, reduce_range=True),
+    "percentile": PERCENTILE,
+    "percentile_9999": replace(PERCENTILE, percentile=99.99),
+    "entropy": replace(MINMAX, method="entropy", calib_bins=512),
+    "entropy_2048": replace(MINMAX, method="entropy", calib_bins=2048),
+    "s8s8": replace(MINMAX, activation="s8", activation_symmetric=True),
+    "qoperator": replace(MINMAX, quant_format="qoperator"),
+    "float_stem": replace(MINMAX, float_first_convs=1),
+    "float_stem_dw0": replace(MINMAX, float_first_convs=2),
+    "float_head": replace(MINMAX, exclude=("/backbone/conv_head/",)),
+    "percentile_float_stem": replace(PERCENTILE, float_first_convs=1),
+    "percentile_9999_float_stem": replace(PERCENTILE, percentile=99.99, float_first_convs=1),
     # int8 stem without the input fold / channel pad (ORT's im2col path for 3 channels)
-    "int8_stem_unfolded": QuantSettings(float_first_convs=0, fold_input=False),
+    "int8_stem_unfolded": replace(MINMAX, fold_input=False),
     # the tail after the last Conv quantized like the rest (the default before float_tail)
-    "quantized_tail": QuantSettings(float_first_convs=0, float_tail=False),
-    "float_stem_quantized_tail": QuantSettings(float_first_convs=1, float_tail=False),
+    "quantized_tail": replace(MINMAX, float_tail=False),
+    "float_stem_quantized_tail": replace(MINMAX, float_first_convs=1, float_tail=False),
 }
 STAGE2_SETTINGS = {
     "minmax": QuantSettings(method="minmax"),
@@ -130,6 +137,9 @@ def main(argv=None) -> int:
                     help="comma list of settings whose full map is encoded for R@1/R@5 and the "
                          "stage-2 change (default: all; the others get latency and cosine)")
     ap.add_argument("--calib-images", type=int, default=256)
+    ap.add_argument("--calib-seed", type=int, default=0,
+                    help="rng seed of the calibration subset (0: the crops export uses); other "
+                         "seeds measure how much the figures move with the subset alone")
     ap.add_argument("--heldout", type=int, default=256, help="val crops for the cosine")
     ap.add_argument("--rounds", type=int, default=10)
     ap.add_argument("--runs", type=int, default=20, help="timed runs per model per round")
@@ -164,7 +174,7 @@ def main(argv=None) -> int:
     table = crop_table(ds)
     crops = cached_crops(ds, table, size, args.cache)
     # The same calibration crops as export (export/main.py step 2).
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(args.calib_seed)
     train_rows = np.flatnonzero(table.split == "train")
     cal_rows = np.sort(rng.choice(train_rows, min(args.calib_images, len(train_rows)), replace=False))
     calib = np.ascontiguousarray(crops[cal_rows].transpose(0, 3, 1, 2), np.float32) / 255.0
@@ -172,7 +182,8 @@ def main(argv=None) -> int:
     held = np.sort(np.random.default_rng(1).choice(val_rows, min(args.heldout, len(val_rows)),
                                                    replace=False))
     result: dict = {"models": str(args.models), "data": str(args.data), "input": size,
-                    "calibration_images": len(cal_rows), "heldout_crops": len(held),
+                    "calibration_images": len(cal_rows),
+                    "calibration_seed": args.calib_seed, "heldout_crops": len(held),
                     "n_queries": None, "rounds": args.rounds, "runs_per_round": args.runs,
                     "settings": {k: SETTINGS[k].to_dict() for k in names}}
     with tempfile.TemporaryDirectory(prefix="quant-ablation-") as tmp:
@@ -188,8 +199,11 @@ def main(argv=None) -> int:
         for name in progress(names, len(names), "quantizing"):
             st = SETTINGS[name]
             # Ranges depend only on the calibration itself (method, bins, symmetry).
-            ckey = f"{st.method}-{st.calib_bins}-{st.percentile}-{st.activation_symmetric}"
-            ranges = args.cache / f"ranges-{prep_key}-{len(cal_rows)}-{ckey}.json"
+            # (the percentile in the name of every method: the names of existing caches)
+            pct = st.percentile if st.method == "percentile" else 99.999
+            ckey = f"{st.method}-{st.calib_bins}-{pct}-{st.activation_symmetric}"
+            seed = f"-seed{args.calib_seed}" if args.calib_seed else ""
+            ranges = args.cache / f"ranges-{prep_key}-{len(cal_rows)}{seed}-{ckey}.json"
             if not ranges.is_file():
                 t = time.monotonic()
                 calibrate(prep, calib, st, ranges)

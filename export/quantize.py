@@ -28,21 +28,31 @@ FORMATS = ("qdq", "qoperator")
 
 @dataclass(frozen=True)
 class QuantSettings:
-    method: str = "minmax"
+    # Percentile 99.99 with the int8 stem (float_first_convs=0, fold_input): measured by
+    # bench/quant_ablation.py on the demo vessel (models-demo-7, 208 queries, 256 calibration
+    # crops drawn four ways, --calib-seed 0/1/2/3; 1 thread pinned to core 1 while the other
+    # core trained; fp32 17.3-18.3 ms): 8.5-9.2 ms, 2.02/2.01/2.01/2.03x, R@1 61.3/60.4/60.5/
+    # 61.3 vs fp32 60.0, stage-2 mean +4.9/+3.5/+3.6/+1.1 %. Thin margin: seed 0 (the crops
+    # export uses) is 0.1 below export's 5 % tolerance, and 512 crops (seed 0) gave +5.5 %
+    # (R@1 59.9), so more calibration images do not help. Same subsets, minmax: 2.01-2.04x,
+    # R@1 59.3-60.5, stage-2 +6.6/+6.7/+3.3/+3.0 % (+5.9 % with 512); the float stem (minmax,
+    # seeds 0-2) 1.76-1.90x, stage-2 +2.9/+1.0/-0.5 %: the fallback (--float-first-convs 1
+    # --quant-method minmax) when the stage-2 check fails. Percentile 99.999 (seed 0): R@1
+    # 57.1, stage-2 +11.1 %; entropy (512/2048 bins) R@1 53.1/46.3, stage-2 +16/+18 %: their
+    # clipping hurts the max-pooled stage-2 feature. Stage 2 itself is calibrated with minmax
+    # whatever this says (export/main.py).
+    method: str = "percentile"
     per_channel: bool = True
     reduce_range: bool = False
     exclude: tuple[str, ...] = ()          # node names (or name prefixes) kept in float
     exclude_op_types: tuple[str, ...] = ()  # e.g. ("Sigmoid",)
     only_prefixes: tuple[str, ...] = ()     # quantize only nodes whose name starts so
-    # The first N Conv nodes kept in float. 1 (the stem) by default. bench/quant_ablation.py
-    # on the demo vessel (models-demo-7; 1 thread pinned to core 1 while the other core
-    # trained, load 1.7-2.2; fp32 17.5 ms): float stem 9.5 ms (1.84x), R@1 60.5 vs 60.0,
-    # stage-2 mean +2.9 %; int8 stem with fold_input 8.9 ms (1.97x; 2.03x with the old
-    # quantized tail) but stage-2 mean +6.6 % (over the 5 % default; +5.6..6.8 % in every
-    # int8-stem run); int8 stem without the fold 10.0 ms (1.76x: ORT's im2col path for 3
-    # input channels). Stem, first depthwise and first pointwise in float (3): R@1 -2.5,
-    # stage-2 +6.1 % in a full export, so not better either.
-    float_first_convs: int = 1
+    # The first N Conv nodes kept in float; 0 (the stem in int8, with fold_input) by default,
+    # see `method` for the figures. Earlier single runs (minmax): float stem 1.84x, stage-2
+    # +2.9 %; int8 stem without the fold 1.76x (ORT's im2col path for 3 input channels); stem,
+    # first depthwise and first pointwise in float (3): R@1 -2.5, stage-2 +6.1 % in a full
+    # export. The float stem (1) is the fallback when the stage-2 tolerance is tight.
+    float_first_convs: int = 0
     # Everything after the last Conv (GeM pooling, the stage-2 feature's max/mean, the L2
     # normalization) stays float: those tensors are small, so int8 saves no time there
     # (ORT profile: same tail time), and with the L2 norm computed from requantized squares
@@ -64,7 +74,7 @@ class QuantSettings:
     activation: str = "u8"                  # u8 (U8S8, the x86 VNNI fast path) or s8 (S8S8)
     activation_symmetric: bool = False
     quant_format: str = "qdq"               # qdq or qoperator (QLinearConv in the file)
-    percentile: float = 99.999              # percentile calibration: kept share of values
+    percentile: float = 99.99               # percentile calibration: kept share of values
     calib_bins: int = 2048                  # histogram bins (entropy, percentile)
 
     def to_dict(self) -> dict:

@@ -109,3 +109,36 @@ def test_tail_after_last_conv_is_float(tiny_stage1):
 
     quantized = _quantize(tiny_stage1, "qtail", replace(QuantSettings(), float_tail=False)).graph
     assert _producers(quantized)["feature"].op_type == "DequantizeLinear"
+
+
+def test_default_settings_quantize_the_stem_with_the_folded_input(tiny_stage1):
+    # The measured default (export/quantize.py): int8 stem, normalization folded, 4 channels.
+    g = _quantize(tiny_stage1, "default", QuantSettings()).graph
+    first = [n for n in g.node if "image" in n.input]
+    assert [n.op_type for n in first] == ["QuantizeLinear"]
+    stem = next(n for n in g.node if n.op_type == "Conv")
+    assert _producers(g)[stem.input[0]].op_type == "DequantizeLinear"
+    w = numpy_helper.to_array(next(t for t in g.initializer
+                                   if t.name == _producers(g)[stem.input[1]].input[0]))
+    assert w.dtype == np.int8 and w.shape[1] == 4
+
+
+def test_percentile_calibration_clips_the_tails_it_is_told_to(tiny_stage1):
+    from onnxruntime.quantization.calibrate import load_tensors_data
+
+    from proteus_edge.export.quantize import calibrate
+
+    _, prep, calib, tmp = tiny_stage1
+
+    def ranges(name, settings):
+        data = load_tensors_data(calibrate(prep, calib, settings, tmp / f"{name}.json")).data
+        return {k: (float(np.asarray(v.range_value[0]).min()),
+                    float(np.asarray(v.range_value[1]).max())) for k, v in data.items()}
+
+    wide = ranges("p99999", QuantSettings(method="percentile", percentile=99.999))
+    narrow = ranges("p9999", QuantSettings(method="percentile", percentile=99.99))
+    assert wide.keys() == narrow.keys()
+    # A smaller kept share never widens a range, and on real activations it narrows some.
+    assert all(narrow[k][0] >= wide[k][0] - 1e-6 and narrow[k][1] <= wide[k][1] + 1e-6
+               for k in wide)
+    assert sum(narrow[k][1] < wide[k][1] - 1e-6 for k in wide) >= len(wide) // 4

@@ -48,7 +48,7 @@ STAGE2_DEFAULTS = {
     # `rollout_share` of tuples get the errors the model itself made walking the train split in
     # closed loop the epoch before (DAgger-style; beyond paper), the rest the synthetic noise.
     # Neither "rollout" nor r1_source "tracker" is the default: measured with
-    # bench/stage2_seeds.py-style runs on the demo vessel (3 epochs, test split, mean over
+    # bench/stage2_seeds.py-style runs on an earlier demo vessel (3 epochs, test split, mean over
     # seeds), closed-loop stage-2 mean: default 1.29 m (4 seeds, 1.18-1.36), rollout 1.33 m
     # (3 seeds), tracker r1 (r1_random 0.2) 1.24 m (3 seeds) but true-history xhz 2.2 m vs
     # 0.82 m (it collapses to p_init). Seed spread exceeds every difference.

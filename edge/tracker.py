@@ -170,7 +170,7 @@ class Tracker:
         if not sel.on_deck:
             return 0.0
         cfg = self.config
-        ref_sim = float(top_sims[np.flatnonzero(top == sel.ref)[0]])
+        ref_sim = self._ref_similarity(sel, top, top_sims)
         d = np.hypot(*(self.positions[top] - self.positions[sel.ref]).T)
         other = (d > cfg.place_radius_m) | (self.deck_index[top] != self.deck_index[sel.ref])
         margin = ref_sim - float(top_sims[other][0]) if other.any() else cfg.margin_full
@@ -181,8 +181,12 @@ class Tracker:
         """(lost, retrieval confidence) for this frame's selection."""
         cfg = self.config
         conf = self.retrieval_confidence(sel, top, top_sims)
-        ref_sim = float(top_sims[np.flatnonzero(top == sel.ref)[0]])
-        return ref_sim < cfg.min_similarity or conf < cfg.lost_confidence, conf
+        weak = self._ref_similarity(sel, top, top_sims) < cfg.min_similarity
+        return weak or conf < cfg.lost_confidence, conf
+
+    @staticmethod
+    def _ref_similarity(sel: Selection, top: np.ndarray, top_sims: np.ndarray) -> float:
+        return float(top_sims[np.flatnonzero(top == sel.ref)[0]])
 
     def _near(self, refs, sims, best: float, pred, deck) -> np.ndarray:
         """Which of `refs` (similarities `sims`) are on `deck`, within the gate of the

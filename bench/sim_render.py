@@ -106,7 +106,9 @@ def estimate(preset: str, seed: int, sample: int, json_path: str | None, workers
     runs = make_runs(v, cfg, seed)
     run_dicts = [{"size": tuple(r.size), "doors": r.doors, "carts": r.carts, "sensor": r.sensor,
                   "lighting": r.lighting(v)} for r in runs]
-    generate._keep_freed_memory()          # as the render workers do
+    from proteus_edge.allocator import keep_freed_memory
+
+    keep_freed_memory(top_pad=64 << 20)    # as the render workers do (generate._pool_init)
     generate._worker_init(seed, cfg["vessel"], run_dicts, cfg["crop_size"], tuple(cfg["survey_size"]))
     load_start = [round(x, 2) for x in os.getloadavg()]
     per_run, cpu_total = {}, 0.0

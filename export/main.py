@@ -267,7 +267,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
                 f"{precision} stage 1 loses {loss_r1:.1f} points of R@1 and changes stage-2 "
                 f"mean error by {loss_s2:+.1f} % over the decks (tolerance {tol_r1} points, "
                 f"{tol_s2_pct} %); try --float-first-convs 1 --quant-method minmax (the "
-                f"3-channel stem in float: more exact, ~5 % slower), or --precision fp32", report)
+                f"3-channel stem in float: more exact, a little slower), or --precision fp32", report)
 
         # 6. the bundle, built beside its final place and renamed in
         stage = out.with_name(out.name + f".tmp{os.getpid()}")

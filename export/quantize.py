@@ -28,8 +28,10 @@ FORMATS = ("qdq", "qoperator")
 
 @dataclass(frozen=True)
 class QuantSettings:
-    # Percentile 99.99 with the int8 stem (float_first_convs=0, fold_input): measured by
-    # bench/quant_ablation.py on the demo vessel (models-demo-7, 208 queries, 256 calibration
+    # Percentile 99.99 with the int8 stem (float_first_convs=0, fold_input): on the demo
+    # vessel's fresh `make demo` export R@1 56.8 -> 59.2, stage-2 mean -2.4 %, 2.00-2.20x at
+    # 1 thread (bench/stage1_precision.py, 3 runs). Measured by bench/quant_ablation.py on an
+    # earlier demo vessel (models-demo-7, 208 queries, 256 calibration
     # crops drawn four ways, --calib-seed 0/1/2/3; 1 thread pinned to core 1 while the other
     # core trained; fp32 17.3-18.3 ms): 8.5-9.2 ms, 2.02/2.01/2.01/2.03x, R@1 61.3/60.4/60.5/
     # 61.3 vs fp32 60.0, stage-2 mean +4.9/+3.5/+3.6/+1.1 %. Thin margin: seed 0 (the crops

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from proteus_edge.allocator import keep_freed_memory
 from proteus_edge.model.aggregation import NetVLAD, init_linear_pca
 from proteus_edge.model.data import CropTable, positives_mask
 from proteus_edge.model.encode import SplitStage1, cached_activations, descriptors_features
@@ -40,22 +41,6 @@ STAGE1_DEFAULTS = {
     "margin": 0.1, "n_neg": 4, "neg_radius": 2.0, "anchors_per_epoch": 2000,
     "augment": True, "anchor_pool": 2000, "seed": 0,
 }
-
-
-def keep_freed_memory(limit: int = 1 << 30) -> bool:
-    """Ask glibc to serve big blocks from the heap and keep freed memory (up to `limit`)
-    instead of mmap/munmap per tensor: every fine-tuning step allocates and frees ~100 MB
-    buffers, and the page faults of fresh mmaps cost as much CPU as the step's arithmetic
-    (measured: 0.9 s system time per step of 2.5 s). Allocation policy only; results are
-    unchanged. Returns whether it took effect (False off glibc)."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6")
-        m_trim_threshold, m_mmap_threshold = -1, -3
-        return bool(libc.mallopt(m_mmap_threshold, limit)) and bool(libc.mallopt(m_trim_threshold, limit))
-    except (OSError, AttributeError):
-        return False
 
 
 @contextlib.contextmanager

@@ -48,7 +48,7 @@ STAGE2_DEFAULTS = {
     # `rollout_share` of tuples get the errors the model itself made walking the train split in
     # closed loop the epoch before (DAgger-style; beyond paper), the rest the synthetic noise.
     # Neither "rollout" nor r1_source "tracker" is the default: measured with
-    # bench/stage2_seeds.py-style runs on an earlier demo vessel (3 epochs, test split, mean over
+    # scratch runs of train_stage2 + score (as bench/stage2_seeds.py does) on an earlier demo vessel (3 epochs, test split, mean over
     # seeds), closed-loop stage-2 mean: default 1.29 m (4 seeds, 1.18-1.36), rollout 1.33 m
     # (3 seeds), tracker r1 (r1_random 0.2) 1.24 m (3 seeds) but true-history xhz 2.2 m vs
     # 0.82 m (it collapses to p_init). Seed spread exceeds every difference.
@@ -93,6 +93,7 @@ class TupleSampler:
         if cfg["r1_source"] in ("retrieval", "mixed", "tracker"):
             db = np.flatnonzero(table.split == "train")
             self.topk = retrieval_topk(desc, self.q, db, cfg["topk"])
+        if cfg["r1_source"] == "tracker":
             # the tracker's pick: the best reference on the (held) deck, else the top-1
             on = table.deck[self.topk] == table.deck[self.q][:, None]
             self.on_deck = self.topk[np.arange(len(self.q)), np.where(on.any(1), on.argmax(1), 0)]
@@ -105,6 +106,8 @@ class TupleSampler:
         tuple_r1 = np.where(self.r_t3[sel] >= 0, self.r_t3[sel], self.r2[sel])
         if src == "tuple":
             return tuple_r1
+        # drawn for every retrieval source (the tracker's and the others' random streams stay
+        # as they were measured)
         uniform = self.topk[sel, rng.integers(0, self.topk.shape[1], len(sel))]
         if src == "tracker":
             return np.where(rng.random(len(sel)) < self.cfg["r1_random"], uniform,

@@ -24,9 +24,9 @@ from proteus_edge.report import write_json
 PRESETS = {
     # The sample vessel of the README.
     # Stage 2 for 3 epochs: on two cores the default 12 take ~10 min alone, and the demo's
-    # budget is 30 min for everything (a fresh make demo measured 21.5 min with 3).
-    # int8 at the export defaults (float stem conv) on this vessel: R@1 +1.5 points, stage-2
-    # mean error -1.3 % over the decks, inside the default tolerances.
+    # budget is 30 min for everything (a fresh make demo measured 18.5 min with 3).
+    # int8 at the export defaults (int8 stem, percentile calibration) on this vessel: R@1
+    # +2.4 points, stage-2 mean error -2.4 % over the decks, inside the default tolerances.
     "demo": {"seed": 7, "sim": [], "train": ["--epochs", "3"], "export": [],
              "run_speed": "1"},
     # A few minutes end to end, for the slow end-to-end test.

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from proteus_edge.allocator import keep_freed_memory
 from proteus_edge.calib.ship import XHZ_DECKS
 
 OUTPUTS = ("vessel.json", "survey", "runs", "recordings", "floorplans", "report.json", "DONE")
@@ -70,25 +71,10 @@ def _worker_init(seed: int, vessel_params: dict, runs: list[dict], crop_size: in
     _W["scenes"] = {}
 
 
-def _keep_freed_memory() -> None:
-    """A frame allocates and frees the same large numpy temporaries again and again; glibc gives
-    blocks over 128 KiB back to the kernel at once (mmap/munmap), so every temporary faults in
-    fresh zeroed pages (about a tenth of a worker's CPU). A render worker keeps freed memory for
-    reuse instead (its peak use is a few hundred MB). No-op where libc is not glibc."""
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
-    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3
-    libc.mallopt(M_MMAP_THRESHOLD, 1 << 30)
-    libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
-    libc.mallopt(M_TOP_PAD, 64 << 20)
-
-
 def _pool_init(*args) -> None:
-    _keep_freed_memory()               # a worker process of its own: its allocator, its choice
+    # a worker process of its own allocates and frees a frame's temporaries again and again
+    # (peak a few hundred MB): keep freed memory for reuse
+    keep_freed_memory(top_pad=64 << 20)
     _worker_init(*args)
 
 

@@ -99,3 +99,24 @@ class CoordNorm:
     @classmethod
     def from_dict(cls, d: dict) -> "CoordNorm":
         return cls((float(d["min"][0]), float(d["min"][1])), float(d["scale"]))
+
+
+def deck_exits(xy: np.ndarray, deck: np.ndarray, time_ms: np.ndarray, merge_m: float = 2.0
+               ) -> dict:
+    """Where a walk in time order (the survey) changes deck, on both decks: for every change
+    between consecutive frames, the last position on the old deck and the first on the new one
+    (the stairs or the ladder). Points of one deck closer than `merge_m` are kept once.
+    Returns {deck: float64 [n, 2]}; a deck the walk never leaves or enters is absent.
+    The tracker refuses a deck change far from these points: a robot changes deck on stairs."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    deck = np.asarray(deck)
+    order = np.argsort(np.asarray(time_ms), kind="stable")
+    xy, deck = xy[order], deck[order]
+    change = np.flatnonzero(deck[1:] != deck[:-1])
+    points: dict = {}
+    for i in change:
+        for d, p in ((deck[i].item(), xy[i]), (deck[i + 1].item(), xy[i + 1])):
+            kept = points.setdefault(d, [])
+            if all(np.hypot(*(p - q)) >= merge_m for q in kept):
+                kept.append(p)
+    return {d: np.array(v, np.float64) for d, v in points.items()}

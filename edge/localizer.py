@@ -3,8 +3,8 @@
 Per frame: query crop in the map's geometry (a panorama: the crop at the mount yaw through the
 cached remap tables; a perspective camera: its precomputed undistort-and-reproject tables) ->
 stage 1 (descriptor + feature, one pass) -> exact top-K cosine search (one matrix-vector product
-against the precomputed float32 map matrix) -> the tracker (edge/tracker.py: deck with hysteresis,
-reference re-ranked by the track, history kept honest) -> stage 2 with the rolling two-frame
+against the precomputed float32 map matrix) -> the tracker (edge/tracker.py: deck with hysteresis
+and the deck-exit rule, reference re-ranked by the track, history kept honest) -> stage 2 with the rolling two-frame
 history (features, *estimated* positions, azimuths) -> confidence and status.
 
 Stage-2 inputs, in the paper's order: reference 1 is the retrieved map crop, references 2 and 3
@@ -79,6 +79,9 @@ class LocalizerConfig:
     margin_full: float = TrackerConfig.margin_full
     min_similarity: float = TrackerConfig.min_similarity
     lost_confidence: float = TrackerConfig.lost_confidence
+    exit_radius_m: float = TrackerConfig.exit_radius_m
+    established_frames: int = TrackerConfig.established_frames
+    max_step_m: float = TrackerConfig.max_step_m
     ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
 
     def tracker(self) -> TrackerConfig:
@@ -156,7 +159,8 @@ class Localizer:
         self._rf = np.empty((1, 3, f), np.float32)
         self._rp = np.empty((1, 3, 2), np.float32)
         self._az = np.empty((1, 4), np.float32)
-        self.tracker = Tracker(self.positions, self.deck_index, self.config.tracker())
+        self.tracker = Tracker(self.positions, self.deck_index, self.config.tracker(),
+                               self._load_deck_exits())
         self._warm_up()
 
     # ------------------------------------------------------------------ loading
@@ -241,6 +245,28 @@ class Localizer:
         self.deck_index = deck
         self.source_ids = ids
         self._deck_names = {d.index: d.name for d in self.decks.decks}
+        # each deck's rows, for the held deck's best reference when the top-K has none
+        self._deck_rows = {int(d): np.flatnonzero(deck == d) for d in np.unique(deck)}
+
+    def _load_deck_exits(self) -> dict | None:
+        """The manifest's deck exits ({deck name: [[x, y], ...]}) by deck index; None (no
+        deck-exit rule) for a bundle exported without them."""
+        exits = self.bundle.manifest.get("deck_exits")
+        if exits is None:
+            return None
+        try:
+            return {self.decks.by_name(name).index: np.asarray(points, np.float64).reshape(-1, 2)
+                    for name, points in exits.items()}
+        except (KeyError, ValueError, TypeError, AttributeError) as exc:
+            raise UserError(f"bundle {self.bundle.path}: manifest deck_exits is unusable "
+                            f"({exc}); re-export the bundle") from None
+
+    def _best_on_deck(self, deck: int) -> tuple:
+        rows = self._deck_rows.get(int(deck))
+        if rows is None or not len(rows):
+            return None, None
+        row = int(rows[np.argmax(self._sims[rows])])
+        return row, float(self._sims[row])
 
     def _warm_up(self) -> None:
         """One stage-1 and one stage-2 pass: checks the output sizes against the map, and takes
@@ -339,6 +365,7 @@ class Localizer:
 
         # The tracker decides the deck, picks the reference (re-ranked by the track) and hands
         # out the history stage 2 may use (edge/tracker.py).
+        top, top_sims = self.tracker.with_held_deck(top, top_sims, self._best_on_deck)
         sel = self.tracker.select(top, top_sims)
         deck, switched, ref = sel.deck, sel.deck_switched, sel.ref
         sim = float(self._sims[ref])

@@ -8,6 +8,13 @@ honest, with rules a robotics engineer can read and tune (numpy only; the edge r
 
 - deck: the top-1 reference votes; the deck changes after `deck_switch_frames` consecutive votes
   for the same other deck (one odd frame does not flip it); a change clears the history.
+  With the deck exits (where the survey walked from deck to deck: calib.ship.deck_exits), a
+  deck held by an established track (`established_frames` confirmed estimates) does not change
+  while the last confirmed estimate lies farther from every exit of the deck than
+  `exit_radius_m` plus `max_step_m` per frame since: a robot changes deck on the stairs.
+  The reference list then always holds the held deck's best map reference
+  (`with_held_deck`), so a look-alike deck that takes the whole top-K makes the frame lost, on
+  the held deck, rather than a jump to the other deck.
   (`hold_deck`, off by default: a frame whose list still holds the track's place on the held
   deck votes for the held deck.)
 - reference: the best top-K reference on the held deck. (`rerank`, off by default: among those
@@ -51,6 +58,11 @@ class TrackerConfig:
     margin_full: float = 0.05       # similarity margin at which the confidence saturates
     min_similarity: float = 0.2     # chosen reference's cosine below this: lost
     lost_confidence: float = 0.05   # retrieval confidence below this: lost (strongly contradicted)
+    # The deck-exit rule (needs the exits; measured on the demo vessel, closed-loop stage-2
+    # mean: survey test 2.20 -> 1.53 m, separate-run 20.4 -> 17.3 m).
+    exit_radius_m: float = 3.0      # a deck change is possible this close to an exit
+    established_frames: int = 5     # confirmed estimates on a deck before the rule holds it
+    max_step_m: float = 0.4         # farthest walk per frame (2 m/s at 5 Hz) once unconfirmed
 
 
 class DeckVote:
@@ -98,13 +110,24 @@ class Selection:
 
 class Tracker:
     def __init__(self, positions: np.ndarray, deck_index: np.ndarray,
-                 config: TrackerConfig | None = None):
+                 config: TrackerConfig | None = None, exits: dict | None = None):
+        """`exits`: {deck: [n, 2] metres} where the decks connect, as `deck_index` names the
+        decks (None: no deck-exit rule)."""
         self.positions = np.asarray(positions, np.float64)
         self.deck_index = np.asarray(deck_index)
         self.config = config or TrackerConfig()
+        self.exits = None if exits is None else \
+            {d: np.asarray(v, np.float64).reshape(-1, 2) for d, v in exits.items()}
         self.deck_vote = DeckVote(self.config.deck_switch_frames)
         self.history: collections.deque = collections.deque(maxlen=2)   # (feat, pos_m, az)
         self.misses = 0             # disagreeing frames in a row
+        self._forget_deck()
+
+    def _forget_deck(self) -> None:
+        self.confirmed = 0          # confirmed estimates since the deck was decided
+        self.last_confirmed = None  # the latest confirmed position on the held deck
+        self.since_confirmed = 0    # frames since it
+        self._consistent = False    # this frame's selection agrees with the track
 
     def reset(self) -> None:
         self.history.clear()
@@ -113,6 +136,36 @@ class Tracker:
     def hint(self, deck: int | None) -> None:
         self.deck_vote.hint(deck)
         self.reset()
+        self._forget_deck()
+
+    @property
+    def held_deck(self):
+        return self.deck_vote.current
+
+    def with_held_deck(self, top: np.ndarray, top_sims: np.ndarray, best_on) -> tuple:
+        """The list with the held deck's best map reference appended when none of `top` lies
+        on it; `best_on(deck) -> (row, similarity)` searches the whole map. (The deck after
+        `select` is the held one or the top-1's, so the list then always has a candidate.)"""
+        held = self.held_deck
+        if held is None or (self.deck_index[top] == held).any():
+            return top, top_sims
+        row, sim = best_on(held)
+        if row is None:
+            return top, top_sims
+        return np.append(top, row), np.append(top_sims, np.float32(sim))
+
+    def deck_locked(self) -> bool:
+        """The deck-exit rule: the held deck cannot change now."""
+        cfg = self.config
+        held = self.held_deck
+        if self.exits is None or held is None or self.last_confirmed is None or \
+                self.confirmed < cfg.established_frames:
+            return False
+        exits = self.exits.get(held)
+        if exits is None or not len(exits):
+            return True         # the survey never left this deck
+        dist = float(np.min(np.hypot(*(exits - self.last_confirmed).T)))
+        return dist > cfg.exit_radius_m + cfg.max_step_m * self.since_confirmed
 
     def predicted(self) -> np.ndarray | None:
         if len(self.history) < 2:
@@ -130,9 +183,13 @@ class Tracker:
         if cfg.hold_deck and pred is not None and vote != held and \
                 self._near(top, top_sims, best, pred, held).any():
             vote = held     # a look-alike on another deck, but the track's place is on the list
+        if vote != held and self.deck_locked():
+            vote = held     # far from the stairs: the other deck is a look-alike
         deck, switched = self.deck_vote.update(vote)
         if switched:
             self.reset()            # the history's positions belong to the other deck
+            self._forget_deck()
+        self._consistent = False
         on = self.deck_index[top] == deck
         cands, sims = top[on], top_sims[on]
         if not len(cands):
@@ -148,6 +205,7 @@ class Tracker:
         near = self._near(cands, sims, best, pred, deck)
         if near.any():
             self.misses = 0
+            self._consistent = True
             ref = int(cands[0])
             if cfg.rerank:
                 agree = cands[near]
@@ -199,6 +257,13 @@ class Tracker:
     def update(self, feature: np.ndarray, position_m: np.ndarray, azimuth: float,
                keep: bool = True) -> None:
         """Record this frame's estimate; `keep=False` (lost) drops the track."""
+        if keep and self._consistent:
+            self.confirmed += 1
+            self.last_confirmed = np.asarray(position_m, np.float64).copy()
+            self.since_confirmed = 0
+        else:
+            self.since_confirmed += 1
+        self._consistent = False
         if not keep:
             self.reset()
             return

@@ -108,7 +108,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
            log=lambda s: None) -> dict:
     import torch
 
-    from proteus_edge.calib.ship import CoordNorm, XHZ_DECKS
+    from proteus_edge.calib.ship import CoordNorm, XHZ_DECKS, deck_exits
     from proteus_edge.calib.shipframe import ShipFrame
     from proteus_edge.export import onnx_export as ox
     from proteus_edge.export.bundle import sign_bundle, write_manifest
@@ -299,6 +299,10 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
                            "positions": "normalized (coord_norm)", "azimuth_unit": "deg"}},
             "crop": {"hfov_deg": 120.0, "width": size[1], "height": size[0]},
             "coord_norm": norm.to_dict(), "decks": XHZ_DECKS.to_dict(),
+            # where the survey walked from deck to deck (metres): the edge tracker's deck-exit
+            # rule refuses a deck change far from them
+            "deck_exits": {d: np.round(v, 3).tolist() for d, v in
+                           deck_exits(table.xy, table.deck, table.time_ms).items()},
             "calibration": {"panorama_mount_yaw_deg": float(mount_yaw),
                             "camera": camera is not None},
             "map": {"n": len(table), "dtype": np.dtype(map_dtype).name,

@@ -50,6 +50,7 @@ class CropTable:
     scene: np.ndarray       # [M] str
     index: np.ndarray       # [M] chronological index of the frame within its scene
     split: np.ndarray       # [M] str
+    time_ms: np.ndarray | None = None   # [M] the frame's timestamp
 
     def __len__(self) -> int:
         return len(self.views)
@@ -82,6 +83,7 @@ def crop_table(ds: XHZDataset, yaws=YAWS, splits=None) -> CropTable:
         scene=np.array([v.frame.scene for v in views]),
         index=np.array(idx, np.int64),
         split=np.array([v.frame.split for v in views]),
+        time_ms=np.array([v.frame.timestamp_ms for v in views], np.int64),
     )
 
 

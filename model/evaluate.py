@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from proteus_edge.calib.ship import CoordNorm
+from proteus_edge.calib.ship import CoordNorm, deck_exits
 from proteus_edge.edge.tracker import Tracker
 from proteus_edge.errors import UserError
 from proteus_edge.model import confidence, metrics
@@ -96,11 +96,14 @@ def _errors(est: dict[str, np.ndarray], gt: np.ndarray) -> dict[str, np.ndarray]
 
 
 def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db_feat, db_yaw,
-                tracker_config=None):
+                tracker_config=None, exits=None, deck_best=None):
     """Walk every sequence in order as the device does: edge.tracker picks the reference and
     keeps the history (the system's own estimates); sequences step in lockstep so stage 2 runs
     batched. Before a track holds two estimates the output is the reference's position (coarse);
     a lost frame (the tracker's rule) gives the reference's position and drops the track.
+    `exits` ({deck: [n, 2]}) turns on the tracker's deck-exit rule; `deck_best` (the output of
+    metrics.best_per_group over the database decks) gives it each deck's best reference, as the
+    device's whole-map search does.
     """
     n = len(q_feat)
     est = db_xy[top[:, 0]].copy()
@@ -111,15 +114,21 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
     wts = np.full((n, 3), 1.0)
     seqs = [np.flatnonzero(seq == s)[np.argsort(order[seq == s], kind="stable")]
             for s in np.unique(seq)]
-    trackers = [Tracker(db_xy, db_deck, tracker_config) for _ in seqs]
+    trackers = [Tracker(db_xy, db_deck, tracker_config, exits) for _ in seqs]
+    column = {} if deck_best is None else {g: j for j, g in enumerate(deck_best[0])}
     for t in range(max(len(s) for s in seqs)):
         live = [(s[t], tr) for s, tr in zip(seqs, trackers) if len(s) > t]
         run = []
         for i, tr in live:
-            sel = tr.select(top[i], sims[i])
+            top_i, sims_i = top[i], sims[i]
+            if deck_best is not None:
+                top_i, sims_i = tr.with_held_deck(
+                    top_i, sims_i, lambda d: (deck_best[1][i, column[d]], deck_best[2][i, column[d]])
+                    if d in column else (None, None))
+            sel = tr.select(top_i, sims_i)
             est[i] = pinit[i] = extrap[i] = r1_xy[i] = db_xy[sel.ref]
             consistent[i], deck[i] = sel.consistent, sel.deck
-            lost[i] = tr.lost(sel, top[i], sims[i])[0]
+            lost[i] = tr.lost(sel, top_i, sims_i)[0]
             if sel.history is not None and not lost[i]:
                 run.append((i, tr, sel))
         if run:
@@ -175,7 +184,8 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
             "q_deck": np.concatenate([p[1].deck for p in parts]),
             "q_yaw": np.concatenate([p[1].yaw for p in parts]),
             "seq": np.concatenate([np.char.add(f"{p[0]}/", p[1].scene.astype(str)) for p in parts]),
-            "order": np.concatenate([p[1].index for p in parts])}
+            "order": np.concatenate([p[1].index for p in parts]),
+            "exits": survey_exits(table)}
         out["runs"] = list(runs)
     summary, per = score(protocol, table, feats, runner, queries)
     out |= summary
@@ -205,7 +215,14 @@ def survey_queries(table, desc, feats, split: str = "test") -> dict:
     return {"q": q, "q_xy": table.xy[q], "q_feat": feats[q], "q_deck": table.deck[q],
             "q_yaw": table.yaw[q], "q_desc": desc[q], "seq": table.scene[q],
             "order": table.index[q], "db_xy": table.xy[db], "db_feat": feats[db],
-            "db_yaw": table.yaw[db], "db_deck": table.deck[db], "db_desc": desc[db]}
+            "db_yaw": table.yaw[db], "db_deck": table.deck[db], "db_desc": desc[db],
+            "exits": survey_exits(table)}
+
+
+def survey_exits(table):
+    """Where the survey walked from deck to deck (the tracker's deck-exit rule); None when
+    the table carries no timestamps."""
+    return None if table.time_ms is None else deck_exits(table.xy, table.deck, table.time_ms)
 
 
 def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None
@@ -236,7 +253,8 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None
         coarse, consistent, r1_xy = ~ok, ok, stage1_xy
     else:
         cl = closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, Q["db_deck"],
-                         db_feat, db_yaw, tracker_config)
+                         db_feat, db_yaw, tracker_config, Q.get("exits"),
+                         metrics.best_per_group(Q["q_desc"], Q["db_desc"], Q["db_deck"]))
         est, pinit, extrap, coarse, wts, hist, consistent, r1_xy = (
             cl[k] for k in ("est", "pinit", "extrap", "coarse", "wts", "hist", "consistent",
                             "r1_xy"))

@@ -38,6 +38,25 @@ def retrieve(query_desc: np.ndarray, db_desc: np.ndarray, k: int = 5, chunk: int
     return np.concatenate(idx), np.concatenate(sims)
 
 
+def best_per_group(query_desc: np.ndarray, db_desc: np.ndarray, db_group: np.ndarray,
+                   chunk: int = 4096) -> tuple[list, np.ndarray, np.ndarray]:
+    """The best database row of every group (deck) for every query, by cosine similarity:
+    (groups, rows [Q, G], sims [Q, G])."""
+    q, db = l2_normalize(query_desc), l2_normalize(db_desc)
+    db_group = np.asarray(db_group)
+    groups = sorted(set(db_group.tolist()))
+    members = [np.flatnonzero(db_group == g) for g in groups]
+    rows = np.empty((len(q), len(groups)), np.int64)
+    sims = np.empty((len(q), len(groups)), np.float32)
+    for s in range(0, len(q), chunk):
+        sim = q[s:s + chunk] @ db.T
+        for j, m in enumerate(members):
+            best = np.argmax(sim[:, m], axis=1)
+            rows[s:s + chunk, j] = m[best]
+            sims[s:s + chunk, j] = sim[np.arange(len(best)), m[best]]
+    return groups, rows, sims
+
+
 def recall_at(query_xy: np.ndarray, db_xy: np.ndarray, topk: np.ndarray, k: int,
               radius: float = POSITIVE_RADIUS_M) -> np.ndarray:
     """Per query: True when one of the first k retrieved references is within `radius`."""

@@ -123,3 +123,19 @@ def test_malformed_ship_frame_dict(mangle, message):
         ShipFrame.from_dict(d)
     with pytest.raises(UserError, match="expected a mapping"):
         ShipFrame.from_dict([1, 2])
+
+
+def test_deck_exits_are_where_the_walk_changes_deck():
+    from proteus_edge.calib.ship import deck_exits
+
+    # deck L0 along y = -75 to the stairs at x = 10, up to L1 (y = -25), back down, up again
+    xy = [(x, -75.0) for x in range(11)] + [(10.0, -25.0), (9.0, -25.0), (10.0, -25.0)] + \
+         [(10.5, -75.0), (10.0, -75.0)] + [(10.2, -25.0)]
+    deck = ["L0"] * 11 + ["L1"] * 3 + ["L0"] * 2 + ["L1"]
+    time_ms = np.arange(len(xy)) * 200
+    shuffle = np.random.default_rng(0).permutation(len(xy))      # order comes from the time
+    exits = deck_exits(np.array(xy)[shuffle], np.array(deck)[shuffle], time_ms[shuffle])
+    assert set(exits) == {"L0", "L1"}
+    assert np.allclose(exits["L0"], [[10.0, -75.0]])                 # three passes, one place
+    assert np.allclose(exits["L1"], [[10.0, -25.0]])
+    assert deck_exits(np.zeros((3, 2)), np.array(["L2"] * 3), np.arange(3)) == {}

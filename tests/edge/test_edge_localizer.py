@@ -159,3 +159,16 @@ def test_a_graph_that_does_not_match_the_manifest_crop_is_refused(bundle_dir, tm
     _rewrite_manifest(b, lambda m: m["crop"].update(width=32, height=32))
     with pytest.raises(UserError, match=r"does not take the manifest's crop \[N, 3, 32, 32\]"):
         Localizer(load_bundle(b, contract=True))
+
+
+def test_manifest_deck_exits_reach_the_tracker(bundle_dir, tmp_path):
+    b = _copy(bundle_dir, tmp_path / "exits")
+    _rewrite_manifest(b, lambda m: m.update(deck_exits={"L2": [[1.0, 2.0]],
+                                                        "L3": [[1.0, 52.0], [4.0, 52.0]]}))
+    loc = Localizer(load_bundle(b, contract=True))
+    assert set(loc.tracker.exits) == {2, 3} and loc.tracker.exits[3].shape == (2, 2)
+    assert Localizer(load_bundle(bundle_dir, contract=True)).tracker.exits is None  # no rule
+    _rewrite_manifest(b, lambda m: m.update(deck_exits={"L9": [[0.0, 0.0]]}))
+    with pytest.raises(UserError, match="deck_exits is unusable") as err:
+        Localizer(load_bundle(b, contract=True))
+    assert "\n" not in str(err.value)

@@ -119,3 +119,75 @@ def test_lost_rule_margin_deck_and_similarity():
     weak = Tracker(POS, DECK, TrackerConfig(min_similarity=0.5))
     top, sims = np.array([5]), np.array([0.3])
     assert weak.lost(weak.select(top, sims), top, sims)[0]
+
+
+# the stairs of the test map: at x = 19 on both decks
+EXITS = {1: np.array([[19.0, 0.0]]), 2: np.array([[19.0, 50.0]])}
+
+
+def test_deck_exit_rule_holds_the_deck_far_from_the_stairs():
+    cfg = TrackerConfig(deck_switch_frames=3, gate_m=3.0, exit_radius_m=3.0,
+                        established_frames=3, max_step_m=0.5)
+    tr = Tracker(POS, DECK, cfg, EXITS)
+    for i in range(6):                                  # an established track at x = 0..5
+        step(tr, [i])
+    assert tr.confirmed >= 3 and tr.deck_locked()
+    # the look-alike deck takes the top for five frames, 14 m from the stairs: the deck holds
+    sels = [step(tr, [26 + k, 6 + k], [0.9, 0.85]) for k in range(5)]
+    assert all(s.deck == 1 and not s.deck_switched for s in sels)
+    # the same tracker without exits switches after three votes
+    free = Tracker(POS, DECK, cfg)
+    for i in range(6):
+        step(free, [i])
+    sels = [step(free, [26 + k, 6 + k], [0.9, 0.85]) for k in range(3)]
+    assert sels[-1].deck_switched and sels[-1].deck == 2
+
+
+def test_deck_exit_rule_lets_the_deck_change_on_the_stairs():
+    cfg = TrackerConfig(deck_switch_frames=3, gate_m=3.0, exit_radius_m=3.0,
+                        established_frames=3)
+    tr = Tracker(POS, DECK, cfg, EXITS)
+    for i in range(12, 18):                             # walking up to the stairs at x = 19
+        step(tr, [i])
+    assert not tr.deck_locked()                         # 2 m from the exit
+    sels = [step(tr, [38, 39, 37][k:k + 1]) for k in range(3)]
+    assert sels[-1].deck_switched and sels[-1].deck == 2
+    assert tr.confirmed == 0                            # the new deck is not established yet
+
+
+def test_deck_exit_rule_unlocks_after_enough_unconfirmed_frames():
+    cfg = TrackerConfig(deck_switch_frames=3, gate_m=3.0, exit_radius_m=3.0,
+                        established_frames=3, max_step_m=1.0)
+    tr = Tracker(POS, DECK, cfg, EXITS)
+    for i in range(6):                                  # confirmed up to x = 5, 14 m to go
+        step(tr, [i])
+    for _ in range(10):                                 # 3 + 10 x 1 m < 14 m: still held
+        sel = tr.select(np.array([30]), np.array([0.9]))
+        tr.update(FEAT, POS[sel.ref], 0.0, keep=False)
+    assert tr.held_deck == 1 and tr.deck_locked()
+    tr = Tracker(POS, DECK, cfg, EXITS)
+    for i in range(6):
+        step(tr, [i])
+    for _ in range(11):                                 # lost frames: no confirmation
+        sel = tr.select(np.array([30]), np.array([0.9]))
+        tr.update(FEAT, POS[sel.ref], 0.0, keep=False)
+    assert tr.held_deck == 1
+    assert tr.since_confirmed == 11 and not tr.deck_locked()   # 3 + 11 x 1 m >= 14 m
+    for _ in range(3):
+        sel = tr.select(np.array([30]), np.array([0.9]))
+        tr.update(FEAT, POS[sel.ref], 0.0, keep=False)
+    assert tr.held_deck == 2
+
+
+def test_held_deck_best_joins_the_list():
+    tr = Tracker(POS, DECK, TrackerConfig(), EXITS)
+    top, sims = np.array([22, 23]), np.array([0.95, 0.94], np.float32)
+    assert tr.with_held_deck(top, sims, lambda d: (2, 0.9))[0].tolist() == [22, 23]  # no deck
+    step(tr, [0])
+    t2, s2 = tr.with_held_deck(top, sims, lambda d: (2, 0.9) if d == 1 else (None, None))
+    assert t2.tolist() == [22, 23, 2] and np.isclose(s2[-1], 0.9)
+    sel = tr.select(t2, s2)
+    assert sel.deck == 1 and sel.ref == 2 and sel.on_deck
+    # the held deck already on the list: unchanged
+    t3, _ = tr.with_held_deck(np.array([22, 3]), sims, lambda d: (2, 0.9))
+    assert t3.tolist() == [22, 3]

@@ -66,3 +66,20 @@ def test_confidence_fit_is_calibrated_on_held_out_data():
     assert np.corrcoef(p, p_true[2000:])[0, 1] > 0.97
     # a constant guess is badly calibrated on the same data: the check can fail
     assert metrics.reliability(np.full(2000, 0.9), y[2000:])["ece"] > 0.2
+
+
+def test_best_per_group_finds_every_decks_best_row():
+    from proteus_edge.model.metrics import best_per_group
+
+    rng = np.random.default_rng(0)
+    db = rng.normal(size=(50, 8)).astype(np.float32)
+    group = np.array(["L1", "L2"] * 25)
+    q = rng.normal(size=(7, 8)).astype(np.float32)
+    groups, rows, sims = best_per_group(q, db, group, chunk=3)
+    assert groups == ["L1", "L2"]
+    cos = (q / np.linalg.norm(q, axis=1, keepdims=True)) @ \
+        (db / np.linalg.norm(db, axis=1, keepdims=True)).T
+    for j, g in enumerate(groups):
+        m = np.flatnonzero(group == g)
+        assert np.array_equal(rows[:, j], m[np.argmax(cos[:, m], axis=1)])
+        assert np.allclose(sims[:, j], cos[:, m].max(axis=1), atol=1e-6)

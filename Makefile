@@ -5,6 +5,9 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 EXTRAS := train,sim,mavlink,test
 PYTEST_ARGS ?=
+# No wheel cache: torch's CUDA wheels are ~5 GB, and a cached copy beside the installed one
+# adds gigabytes to what a clean install writes (a CI run once failed on a full disk).
+PIP_FLAGS ?= --no-cache-dir
 
 .PHONY: venv sysdeps test test-py test-c fuzz demo bench clean
 
@@ -12,8 +15,8 @@ venv: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[$(EXTRAS)]'
+	$(BIN)/python -m pip install -q $(PIP_FLAGS) --upgrade pip
+	$(BIN)/python -m pip install -q $(PIP_FLAGS) -e '.[$(EXTRAS)]'
 	@touch $@
 
 # Debian packages the tests use for real: sshd + rsync (flashing over SSH), cmake + ninja (C).

@@ -8,15 +8,15 @@ honest, with rules a robotics engineer can read and tune (numpy only; the edge r
 
 - deck: the top-1 reference votes; the deck changes after `deck_switch_frames` consecutive votes
   for the same other deck (one odd frame does not flip it); a change clears the history.
-  With the deck exits (where the survey walked from deck to deck: calib.ship.deck_exits), a
-  deck held by an established track (`established_frames` confirmed estimates) does not change
-  while the last confirmed estimate lies farther from every exit of the deck than
-  `exit_radius_m` plus `max_step_m` per frame since: a robot changes deck on the stairs.
-  The reference list then always holds the held deck's best map reference
-  (`with_held_deck`), so a look-alike deck that takes the whole top-K makes the frame lost, on
-  the held deck, rather than a jump to the other deck.
   (`hold_deck`, off by default: a frame whose list still holds the track's place on the held
   deck votes for the held deck.)
+- deck exits (where the survey walked from deck to deck: calib.ship.deck_exits): a deck held
+  by an established track (`established_frames` confirmed estimates) does not change while the
+  last confirmed estimate lies farther from every exit of the deck than `exit_radius_m` plus
+  `max_step_m` per frame since: a robot changes deck on the stairs. The caller adds the held
+  deck's best map reference to a list that has none (`with_held_deck`), so a look-alike deck
+  that takes the whole top-K leaves the frame on the held deck (lost when the look-alike is
+  clearly better) instead of throwing it onto the other deck.
 - reference: the best top-K reference on the held deck. (`rerank`, off by default: among those
   within `sim_slack` of the best, the one nearest the track's constant-velocity prediction.)
 - consistency: no top-K reference on the held deck within `gate_m` of the prediction and within

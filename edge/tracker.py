@@ -59,7 +59,8 @@ class TrackerConfig:
     min_similarity: float = 0.2     # chosen reference's cosine below this: lost
     lost_confidence: float = 0.05   # retrieval confidence below this: lost (strongly contradicted)
     # The deck-exit rule (needs the exits; measured on the demo vessel, closed-loop stage-2
-    # mean: survey test 2.20 -> 1.53 m, separate-run 20.4 -> 17.3 m).
+    # mean: survey test 2.20 -> 1.53 m, separate-run 20.4 -> 17.3 m; with the held deck's best
+    # reference as well (with_held_deck) separate-run 15.1 m, that alone 18.5 m).
     exit_radius_m: float = 3.0      # a deck change is possible this close to an exit
     established_frames: int = 5     # confirmed estimates on a deck before the rule holds it
     max_step_m: float = 0.4         # farthest walk per frame (2 m/s at 5 Hz) once unconfirmed

@@ -81,7 +81,8 @@ class LocalizerConfig:
     lost_confidence: float = TrackerConfig.lost_confidence
     exit_radius_m: float = TrackerConfig.exit_radius_m
     established_frames: int = TrackerConfig.established_frames
-    max_step_m: float = TrackerConfig.max_step_m
+    max_speed_mps: float = TrackerConfig.max_speed_mps
+    frame_period_s: float = TrackerConfig.frame_period_s
     ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
 
     def tracker(self) -> TrackerConfig:
@@ -161,6 +162,7 @@ class Localizer:
         self._az = np.empty((1, 4), np.float32)
         self.tracker = Tracker(self.positions, self.deck_index, self.config.tracker(),
                                self._load_deck_exits())
+        self._last_t_ns: int | None = None
         self._warm_up()
 
     # ------------------------------------------------------------------ loading
@@ -401,8 +403,11 @@ class Localizer:
                 status = "ok" if sel.consistent and confidence >= cfg.ok_confidence else "coarse"
         t4 = time.perf_counter()
 
-        # lost: the history must hold trusted estimates, so the track restarts
-        self.tracker.update(feat[0], position, azimuth, keep=status != "lost")
+        # lost: the history must hold trusted estimates, so the track restarts; the frames'
+        # own clock times the deck-exit rule's walk (a replay at any speed walks at its own)
+        dt_s = None if self._last_t_ns is None else (frame.t_ns - self._last_t_ns) * 1e-9
+        self._last_t_ns = frame.t_ns
+        self.tracker.update(feat[0], position, azimuth, keep=status != "lost", dt_s=dt_s)
         return Estimate(
             x=float(position[0]), y=float(position[1]), deck=self._deck_names.get(deck),
             deck_index=deck, status=status, confidence=confidence,

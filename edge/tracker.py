@@ -13,7 +13,8 @@ honest, with rules a robotics engineer can read and tune (numpy only; the edge r
 - deck exits (where the survey walked from deck to deck: calib.ship.deck_exits): a deck held
   by an established track (`established_frames` confirmed estimates) does not change while the
   last confirmed estimate lies farther from every exit of the deck than `exit_radius_m` plus
-  `max_step_m` per frame since: a robot changes deck on the stairs. The caller adds the held
+  the walk at `max_speed_mps` since: a robot changes deck on the stairs. An estimate the robot
+  could not have walked to from the last confirmed one is no confirmation. The caller adds the held
   deck's best map reference to a list that has none (`with_held_deck`), so a look-alike deck
   that takes the whole top-K leaves the frame on the held deck (lost when the look-alike is
   clearly better) instead of throwing it onto the other deck.
@@ -58,12 +59,15 @@ class TrackerConfig:
     margin_full: float = 0.05       # similarity margin at which the confidence saturates
     min_similarity: float = 0.2     # chosen reference's cosine below this: lost
     lost_confidence: float = 0.05   # retrieval confidence below this: lost (strongly contradicted)
-    # The deck-exit rule (needs the exits; measured on the demo vessel, closed-loop stage-2
-    # mean: survey test 2.20 -> 1.53 m, separate-run 20.4 -> 17.3 m; with the held deck's best
-    # reference as well (with_held_deck) separate-run 15.1 m, that alone 18.5 m).
+    # The deck-exit rule (needs the exits). Measured on the demo vessel, closed-loop stage-2
+    # mean, survey test / separate-run: none 2.20 / 20.4 m; the held deck's best reference
+    # alone (with_held_deck) 2.20 / 18.5 m; both, 2 m/s, no reachability test 1.53 / 15.1 m;
+    # with it 1.53 / 14.1 m; at 1.5 m/s 1.53 / 10.6 m (1.25 m/s the same). The walkers of this
+    # vessel go 0.8-1.0 m/s (median), 1.5 m/s at most over a frame on the survey.
     exit_radius_m: float = 3.0      # a deck change is possible this close to an exit
     established_frames: int = 5     # confirmed estimates on a deck before the rule holds it
-    max_step_m: float = 0.4         # farthest walk per frame (2 m/s at 5 Hz) once unconfirmed
+    max_speed_mps: float = 1.5      # sustained walking speed bound, for reachability
+    frame_period_s: float = 0.2     # time per frame when the caller gives none (5 Hz)
 
 
 class DeckVote:
@@ -127,7 +131,7 @@ class Tracker:
     def _forget_deck(self) -> None:
         self.confirmed = 0          # confirmed estimates since the deck was decided
         self.last_confirmed = None  # the latest confirmed position on the held deck
-        self.since_confirmed = 0    # frames since it
+        self.since_confirmed_s = 0.0    # seconds since it
         self._consistent = False    # this frame's selection agrees with the track
 
     def reset(self) -> None:
@@ -166,7 +170,16 @@ class Tracker:
         if exits is None or not len(exits):
             return True         # the survey never left this deck
         dist = float(np.min(np.hypot(*(exits - self.last_confirmed).T)))
-        return dist > cfg.exit_radius_m + cfg.max_step_m * self.since_confirmed
+        return dist > cfg.exit_radius_m + cfg.max_speed_mps * self.since_confirmed_s
+
+    def _reachable(self, position_m: np.ndarray, dt_s: float) -> bool:
+        """Could the robot walk from the last confirmed estimate to here by now (`gate_m` plus
+        the walk at `max_speed_mps`)? A track that coasted onto a look-alike agrees with itself
+        there, but it is no confirmation of where the robot is."""
+        if self.last_confirmed is None:
+            return True
+        reach = self.config.gate_m + self.config.max_speed_mps * (self.since_confirmed_s + dt_s)
+        return float(np.hypot(*(position_m - self.last_confirmed))) <= reach
 
     def predicted(self) -> np.ndarray | None:
         if len(self.history) < 2:
@@ -256,14 +269,17 @@ class Tracker:
             (sims >= best - cfg.sim_slack)
 
     def update(self, feature: np.ndarray, position_m: np.ndarray, azimuth: float,
-               keep: bool = True) -> None:
-        """Record this frame's estimate; `keep=False` (lost) drops the track."""
-        if keep and self._consistent:
+               keep: bool = True, dt_s: float | None = None) -> None:
+        """Record this frame's estimate; `keep=False` (lost) drops the track. `dt_s`: time
+        since the previous frame (None: `frame_period_s`)."""
+        position_m = np.asarray(position_m, np.float64)
+        dt_s = self.config.frame_period_s if dt_s is None else max(0.0, float(dt_s))
+        if keep and self._consistent and self._reachable(position_m, dt_s):
             self.confirmed += 1
-            self.last_confirmed = np.asarray(position_m, np.float64).copy()
-            self.since_confirmed = 0
+            self.last_confirmed = position_m.copy()
+            self.since_confirmed_s = 0.0
         else:
-            self.since_confirmed += 1
+            self.since_confirmed_s += dt_s
         self._consistent = False
         if not keep:
             self.reset()

@@ -127,7 +127,7 @@ EXITS = {1: np.array([[19.0, 0.0]]), 2: np.array([[19.0, 50.0]])}
 
 def test_deck_exit_rule_holds_the_deck_far_from_the_stairs():
     cfg = TrackerConfig(deck_switch_frames=3, gate_m=3.0, exit_radius_m=3.0,
-                        established_frames=3, max_step_m=0.5)
+                        established_frames=3, max_speed_mps=2.5)
     tr = Tracker(POS, DECK, cfg, EXITS)
     for i in range(6):                                  # an established track at x = 0..5
         step(tr, [i])
@@ -157,7 +157,7 @@ def test_deck_exit_rule_lets_the_deck_change_on_the_stairs():
 
 def test_deck_exit_rule_unlocks_after_enough_unconfirmed_frames():
     cfg = TrackerConfig(deck_switch_frames=3, gate_m=3.0, exit_radius_m=3.0,
-                        established_frames=3, max_step_m=1.0)
+                        established_frames=3, max_speed_mps=5.0)
     tr = Tracker(POS, DECK, cfg, EXITS)
     for i in range(6):                                  # confirmed up to x = 5, 14 m to go
         step(tr, [i])
@@ -168,11 +168,11 @@ def test_deck_exit_rule_unlocks_after_enough_unconfirmed_frames():
     tr = Tracker(POS, DECK, cfg, EXITS)
     for i in range(6):
         step(tr, [i])
-    for _ in range(11):                                 # lost frames: no confirmation
+    for _ in range(12):                                 # lost frames: no confirmation
         sel = tr.select(np.array([30]), np.array([0.9]))
         tr.update(FEAT, POS[sel.ref], 0.0, keep=False)
     assert tr.held_deck == 1
-    assert tr.since_confirmed == 11 and not tr.deck_locked()   # 3 + 11 x 1 m >= 14 m
+    assert np.isclose(tr.since_confirmed_s, 2.4) and not tr.deck_locked()  # 3 + 12 x 1 m > 14 m
     for _ in range(3):
         sel = tr.select(np.array([30]), np.array([0.9]))
         tr.update(FEAT, POS[sel.ref], 0.0, keep=False)
@@ -191,3 +191,24 @@ def test_held_deck_best_joins_the_list():
     # the held deck already on the list: unchanged
     t3, _ = tr.with_held_deck(np.array([22, 3]), sims, lambda d: (2, 0.9))
     assert t3.tolist() == [22, 3]
+
+
+def test_an_estimate_out_of_walking_reach_is_no_confirmation():
+    cfg = TrackerConfig(gate_m=3.0, established_frames=3, max_speed_mps=1.0)
+    tr = Tracker(POS, DECK, cfg, EXITS)
+    for i in range(6):
+        step(tr, [i])
+    n = tr.confirmed
+    # the frame agrees with the track, but the estimate lands 10 m from the last confirmed
+    # one, 0.2 s later: the track coasted onto a look-alike, no confirmation
+    assert tr.select(np.array([6]), np.array([0.9])).consistent
+    tr.update(FEAT, POS[15], 0.0)
+    assert tr.confirmed == n and np.allclose(tr.last_confirmed, POS[5])
+    assert np.isclose(tr.since_confirmed_s, 0.2)
+    # the same jump after a 10 s gap in the frames is walkable: confirmed
+    tr = Tracker(POS, DECK, cfg, EXITS)
+    for i in range(6):
+        step(tr, [i])
+    assert tr.select(np.array([6]), np.array([0.9])).consistent
+    tr.update(FEAT, POS[15], 0.0, dt_s=10.0)
+    assert tr.confirmed == n + 1 and np.allclose(tr.last_confirmed, POS[15])

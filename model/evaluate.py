@@ -116,15 +116,18 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
             for s in np.unique(seq)]
     trackers = [Tracker(db_xy, db_deck, tracker_config, exits) for _ in seqs]
     column = {} if deck_best is None else {g: j for j, g in enumerate(deck_best[0])}
+
+    def best_on(i):     # query i's best reference on a deck, precomputed by best_per_group
+        return lambda d: (deck_best[1][i, column[d]], deck_best[2][i, column[d]]) \
+            if d in column else (None, None)
+
     for t in range(max(len(s) for s in seqs)):
         live = [(s[t], tr) for s, tr in zip(seqs, trackers) if len(s) > t]
         run = []
         for i, tr in live:
             top_i, sims_i = top[i], sims[i]
             if deck_best is not None:
-                top_i, sims_i = tr.with_held_deck(
-                    top_i, sims_i, lambda d: (deck_best[1][i, column[d]], deck_best[2][i, column[d]])
-                    if d in column else (None, None))
+                top_i, sims_i = tr.with_held_deck(top_i, sims_i, best_on(i))
             sel = tr.select(top_i, sims_i)
             est[i] = pinit[i] = extrap[i] = r1_xy[i] = db_xy[sel.ref]
             consistent[i], deck[i] = sel.consistent, sel.deck

@@ -101,20 +101,31 @@ class CoordNorm:
         return cls((float(d["min"][0]), float(d["min"][1])), float(d["scale"]))
 
 
-def deck_exits(xy: np.ndarray, deck: np.ndarray, time_ms: np.ndarray, merge_m: float = 2.0
+def deck_exits(xy: np.ndarray, deck: np.ndarray, time_ms: np.ndarray,
+               scene: np.ndarray | None = None, merge_m: float = 2.0, max_gap_s: float = 10.0
                ) -> dict:
     """Where a walk in time order (the survey) changes deck, on both decks: for every change
     between consecutive frames, the last position on the old deck and the first on the new one
     (the stairs or the ladder). Points of one deck closer than `merge_m` are kept once.
+    A change only counts where the walk is one walk: at most `max_gap_s` between the two frames
+    and, with `scene`, from the last frame of one scene to the first of the next (scenes recorded
+    apart, whose clocks overlap, give no exits).
     Returns {deck: float64 [n, 2]}; a deck the walk never leaves or enters is absent.
     The tracker refuses a deck change far from these points: a robot changes deck on stairs."""
     xy = np.asarray(xy, np.float64).reshape(-1, 2)
-    deck = np.asarray(deck)
-    order = np.argsort(np.asarray(time_ms), kind="stable")
-    xy, deck = xy[order], deck[order]
-    change = np.flatnonzero(deck[1:] != deck[:-1])
+    deck, time_ms = np.asarray(deck), np.asarray(time_ms, np.int64)
+    order = np.argsort(time_ms, kind="stable")
+    xy, deck, time_ms = xy[order], deck[order], time_ms[order]
+    change = deck[1:] != deck[:-1]
+    change &= np.diff(time_ms) <= max_gap_s * 1000.0
+    if scene is not None:
+        scene = np.asarray(scene)[order]
+        first = {s: time_ms[scene == s].min() for s in np.unique(scene)}
+        last = {s: time_ms[scene == s].max() for s in np.unique(scene)}
+        change &= np.array([time_ms[i] == last[scene[i]] and time_ms[i + 1] == first[scene[i + 1]]
+                            for i in range(len(scene) - 1)], bool)
     points: dict = {}
-    for i in change:
+    for i in np.flatnonzero(change):
         for d, p in ((deck[i].item(), xy[i]), (deck[i + 1].item(), xy[i + 1])):
             kept = points.setdefault(d, [])
             if all(np.hypot(*(p - q)) >= merge_m for q in kept):

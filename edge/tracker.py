@@ -168,7 +168,7 @@ class Tracker:
             return False
         exits = self.exits.get(held)
         if exits is None or not len(exits):
-            return True         # the survey never left this deck
+            return False        # where this deck connects is unknown: no rule
         dist = float(np.min(np.hypot(*(exits - self.last_confirmed).T)))
         return dist > cfg.exit_radius_m + cfg.max_speed_mps * self.since_confirmed_s
 

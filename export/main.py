@@ -302,7 +302,8 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
             # where the survey walked from deck to deck (metres): the edge tracker's deck-exit
             # rule refuses a deck change far from them
             "deck_exits": {d: np.round(v, 3).tolist() for d, v in
-                           deck_exits(table.xy, table.deck, table.time_ms).items()},
+                           deck_exits(table.xy, table.deck, table.time_ms,
+                                      table.scene).items()},
             "calibration": {"panorama_mount_yaw_deg": float(mount_yaw),
                             "camera": camera is not None},
             "map": {"n": len(table), "dtype": np.dtype(map_dtype).name,

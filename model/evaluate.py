@@ -225,7 +225,8 @@ def survey_queries(table, desc, feats, split: str = "test") -> dict:
 def survey_exits(table):
     """Where the survey walked from deck to deck (the tracker's deck-exit rule); None when
     the table carries no timestamps."""
-    return None if table.time_ms is None else deck_exits(table.xy, table.deck, table.time_ms)
+    return None if table.time_ms is None else \
+        deck_exits(table.xy, table.deck, table.time_ms, table.scene)
 
 
 def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None

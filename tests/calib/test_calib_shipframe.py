@@ -139,3 +139,21 @@ def test_deck_exits_are_where_the_walk_changes_deck():
     assert np.allclose(exits["L0"], [[10.0, -75.0]])                 # three passes, one place
     assert np.allclose(exits["L1"], [[10.0, -25.0]])
     assert deck_exits(np.zeros((3, 2)), np.array(["L2"] * 3), np.arange(3)) == {}
+
+
+def test_deck_exits_need_one_walk():
+    from proteus_edge.calib.ship import deck_exits
+
+    # two decks recorded apart, both clocks starting at 0: no walk between them, no exits
+    xy = np.array([(x, -75.0) for x in range(5)] + [(x, -25.0) for x in range(5)], float)
+    deck = np.array(["L0"] * 5 + ["L1"] * 5)
+    scene = np.array(["012"] * 5 + ["011"] * 5)
+    overlap = np.concatenate([np.arange(5), np.arange(5)]) * 200
+    assert deck_exits(xy, deck, overlap, scene) == {}
+    # one walk: L0 then L1, 200 ms apart -> one exit on each deck
+    walk = np.arange(10) * 200
+    exits = deck_exits(xy, deck, walk, scene)
+    assert np.allclose(exits["L0"], [[4.0, -75.0]]) and np.allclose(exits["L1"], [[0.0, -25.0]])
+    # the same with an hour between the two recordings: not a walk
+    apart = np.concatenate([np.arange(5) * 200, 3_600_000 + np.arange(5) * 200])
+    assert deck_exits(xy, deck, apart, scene) == {}

@@ -1,6 +1,7 @@
 """The whole export on the tiny fixture: the same inputs give the same bundle bytes, and a
 user's stage 1 whose features stage 2 was not trained on is refused."""
 import hashlib
+import json
 import warnings
 
 import pytest
@@ -27,6 +28,12 @@ def test_export_is_reproducible(tiny_xhz, tiny_models, tmp_path):
         tars.append(pack_bundle(out, tmp_path / f"run{k}" / "bundle.tar").read_bytes())
     assert hashes[0] == hashes[1]
     assert tars[0] == tars[1]
+    # The manifest carries the survey's deck exits for the edge tracker. The fixture's scenes
+    # are recorded apart (every clock starts at 0), so there are none, and the rule stays off.
+    from proteus_edge.model.data import crop_table, load_survey
+    from proteus_edge.model.evaluate import survey_exits
+    manifest = json.loads((tmp_path / "run0" / "bundle" / "manifest.json").read_text())
+    assert manifest["deck_exits"] == {} == survey_exits(crop_table(load_survey(tiny_xhz)))
     # The int8 model really is quantized (not a copy of the fp32 file).
     import onnx
     ops = {n.op_type for n in onnx.load(str(tmp_path / "run0" / "bundle" / "stage1.onnx")).graph.node}

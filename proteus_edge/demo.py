@@ -6,10 +6,13 @@
 
 Every step is the user-facing command run as a subprocess, so the demo exercises exactly what a
 user types. Steps whose outputs exist for the same inputs are skipped (a stamp file records the
-command line), so a second run reuses the cache.
+command line and a fingerprint of the code the step runs), so a second run reuses the cache and a
+code change re-runs what it affects.
 """
 from __future__ import annotations
 
+import hashlib
+import importlib.util
 import json
 import shutil
 import signal
@@ -64,9 +67,11 @@ class Steps:
         return [sys.executable, "-m", "proteus_edge", *map(str, args)]
 
     def run(self, name: str, cmd: list[str], outputs: list[Path], stamp_dir: Path | None = None,
-            **popen) -> None:
+            code: tuple[str, ...] = (), **popen) -> None:
         stamp = (stamp_dir or self.out) / f".stamp-{name}.json"
         key = {"cmd": cmd[2:]}
+        if code:
+            key["code"] = code_fingerprint([package_dir(part) for part in code])
         # A step without outputs to reuse (flash, the edge runs) always runs.
         if outputs and all(p.exists() for p in outputs) and stamp.is_file() \
                 and json.loads(stamp.read_text()) == key:
@@ -84,6 +89,30 @@ class Steps:
         stamp.write_text(json.dumps(key))
 
 
+# The code each cached step runs (folders of the installed package): a change to it re-runs the
+# step, so cached results never outlive the code that made them.
+STEP_CODE = {"sim": ("sim", "calib"), "train": ("model", "calib"),
+             "eval": ("model", "edge", "calib"), "export": ("export", "model", "edge", "calib")}
+
+
+def package_dir(part: str) -> Path:
+    """The folder of `proteus_edge.<part>`, found without importing it."""
+    spec = importlib.util.find_spec(f"proteus_edge.{part}")
+    if spec is None or not spec.submodule_search_locations:
+        raise UserError(f"proteus_edge.{part} is not installed (run `make venv`)")
+    return Path(next(iter(spec.submodule_search_locations)))
+
+
+def code_fingerprint(folders) -> str:
+    """sha256 over the Python sources under `folders` (names and bytes), 16 hex digits."""
+    h = hashlib.sha256()
+    for folder in map(Path, folders):
+        for path in sorted(folder.rglob("*.py")):
+            h.update(path.relative_to(folder).as_posix().encode() + b"\0")
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def run_demo(args) -> int:
     from proteus_edge.demo_report import write_report
     from proteus_edge.nullmodem import NullModem
@@ -98,22 +127,23 @@ def run_demo(args) -> int:
 
     steps.run("sim", steps.cli("sim", "--preset", args.preset, "--seed", preset["seed"],
                                "--out", vessel, "--json", out / "sim.json", *preset["sim"]),
-              [vessel / "report.json", out / "sim.json"], stamp_dir=cache)
+              [vessel / "report.json", out / "sim.json"], stamp_dir=cache, code=STEP_CODE["sim"])
     steps.run("train", steps.cli("train", "--data", vessel, "--out", models, "--cache",
                                  cache / "model", "--json", models / "train_report.json",
                                  *preset["train"]),
-              [models / "stage1.json", models / "stage2.json"], stamp_dir=cache)
+              [models / "stage1.json", models / "stage2.json"], stamp_dir=cache,
+              code=STEP_CODE["train"])
     if (out / "train.json").resolve() != (models / "train_report.json").resolve():
         shutil.copyfile(models / "train_report.json", out / "train.json")
     for protocol in PROTOCOLS:
         steps.run(f"eval-{protocol}",
                   steps.cli("eval", "--data", vessel, "--models", models, "--protocol", protocol,
                             "--cache", cache / "model", "--json", out / f"eval-{protocol}.json"),
-                  [out / f"eval-{protocol}.json"])
+                  [out / f"eval-{protocol}.json"], code=STEP_CODE["eval"])
     bundle = out / "bundle"
     steps.run("export", steps.cli("export", "--models", models, "--data", vessel, "--out", bundle,
                                   "--json", out / "export.json", *preset["export"]),
-              [bundle / "manifest.json", out / "export.json"])
+              [bundle / "manifest.json", out / "export.json"], code=STEP_CODE["export"])
     root = out / "robot"
     steps.run("flash", steps.cli("flash", bundle, "--root", root, "--json", out / "flash.json"),
               [])   # flashing an installed release re-verifies it and is quick

@@ -110,3 +110,30 @@ print(len(names), ",".join(heavy))
     count, _, heavy = out.stdout.strip().partition(" ")
     assert int(count) >= 5
     assert heavy == "", f"runtime-side import pulled in {heavy}"
+
+
+def test_demo_steps_rerun_when_their_code_changes(tmp_path, monkeypatch):
+    from proteus_edge import demo
+
+    src = tmp_path / "pkg"
+    (src / "sub").mkdir(parents=True)
+    (src / "a.py").write_text("x = 1\n")
+    (src / "sub" / "b.py").write_text("y = 2\n")
+    (src / "notes.txt").write_text("not code")
+    before = demo.code_fingerprint([src])
+    (src / "notes.txt").write_text("changed, still not code")
+    assert demo.code_fingerprint([src]) == before
+    (src / "sub" / "b.py").write_text("y = 3\n")
+    assert demo.code_fingerprint([src]) != before
+
+    # a step is skipped while its command and its code stay the same, and re-runs after
+    monkeypatch.setattr(demo, "package_dir", lambda part: src)
+    steps = demo.Steps(tmp_path / "out")
+    out = tmp_path / "result.txt"
+    cmd = [sys.executable, "-c", f"open({str(out)!r}, 'a').write('run\\n')"]
+    for _ in range(2):
+        steps.run("step", cmd, [out], code=("pkg",))
+    assert out.read_text() == "run\n" and steps.skipped == ["step"]
+    (src / "a.py").write_text("x = 2\n")
+    steps.run("step", cmd, [out], code=("pkg",))
+    assert out.read_text() == "run\nrun\n"

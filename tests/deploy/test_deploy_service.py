@@ -51,8 +51,13 @@ def test_retention_removes_old_logs_never_the_open_one(tmp_path):
     files = sorted((tmp_path / "logs").glob("proteus-*.mcap"))
     assert files and files[-1] == Path(report["log"])     # the last one written is kept
     assert sum(f.stat().st_size for f in files[:-1]) <= 4 * 2**10 * 1.05 + 2**12
-    assert _poses(files[-1]) >= 1
-    assert int(files[-1].stem.rsplit("-", 1)[1]) >= 3      # several rotations happened
+    # every kept file is a complete MCAP (the open one included). The log rotates on a timer,
+    # so the last file may have opened after the last frame and hold no pose: no pose count.
+    for f in files:
+        _poses(f)
+    last = int(files[-1].stem.rsplit("-", 1)[1])
+    assert last >= 3                                        # several rotations happened
+    assert len(files) < last + 1                            # and old files were removed
 
 
 def test_bad_config_is_one_line(tmp_path):

@@ -13,11 +13,11 @@ honest, with rules a robotics engineer can read and tune (numpy only; the edge r
 - deck exits (where the survey walked from deck to deck: calib.ship.deck_exits): a deck held
   by an established track (`established_frames` confirmed estimates) does not change while the
   last confirmed estimate lies farther from every exit of the deck than `exit_radius_m` plus
-  the walk at `max_speed_mps` since: a robot changes deck on the stairs. An estimate the robot
-  could not have walked to from the last confirmed one is no confirmation. The caller adds the held
-  deck's best map reference to a list that has none (`with_held_deck`), so a look-alike deck
-  that takes the whole top-K leaves the frame on the held deck (lost when the look-alike is
-  clearly better) instead of throwing it onto the other deck.
+  the walk at `max_speed_mps` since: a robot changes deck on the stairs. An estimate the
+  robot could not have walked to from the last confirmed one is no confirmation. The caller
+  adds the held deck's best map reference to a list that has none (`with_held_deck`), so a
+  look-alike deck that takes the whole top-K leaves the frame on the held deck (lost when the
+  look-alike is clearly better) instead of throwing it onto the other deck.
 - reference: the best top-K reference on the held deck. (`rerank`, off by default: among those
   within `sim_slack` of the best, the one nearest the track's constant-velocity prediction.)
 - consistency: no top-K reference on the held deck within `gate_m` of the prediction and within

@@ -106,10 +106,8 @@ def estimate(preset: str, seed: int, sample: int, json_path: str | None, workers
     runs = make_runs(v, cfg, seed)
     run_dicts = [{"size": tuple(r.size), "doors": r.doors, "carts": r.carts, "sensor": r.sensor,
                   "lighting": r.lighting(v)} for r in runs]
-    from proteus_edge.allocator import keep_freed_memory
-
-    keep_freed_memory(top_pad=64 << 20)    # as the render workers do (generate._pool_init)
-    generate._worker_init(seed, cfg["vessel"], run_dicts, cfg["crop_size"], tuple(cfg["survey_size"]))
+    # set up as a render worker is (its allocator policy included)
+    generate._pool_init(seed, cfg["vessel"], run_dicts, cfg["crop_size"], tuple(cfg["survey_size"]))
     load_start = [round(x, 2) for x in os.getloadavg()]
     per_run, cpu_total = {}, 0.0
     with tempfile.TemporaryDirectory() as tmp:

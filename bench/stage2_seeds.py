@@ -60,6 +60,7 @@ def main(argv=None) -> int:
     from proteus_edge.model import evaluate as E
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.encode import DEFAULT_CACHE
+    from proteus_edge.model.stage2 import read_stage2_config
     from proteus_edge.model.train import survey_features
     from proteus_edge.model.train_stage2 import train_stage2
     from proteus_edge.report import progress, write_json
@@ -67,7 +68,7 @@ def main(argv=None) -> int:
     ds = load_survey(args.data)
     table = crop_table(ds)
     desc, feats = survey_features(args.models, ds, table, args.cache or DEFAULT_CACHE)
-    norm = CoordNorm.fit(np.array([[f.x, f.y] for f in ds.frames()]))
+    norm = CoordNorm.from_dict(read_stage2_config(args.models)["coord_norm"])   # as trained
     Q = E.survey_queries(table, desc, feats, "test")
     runs = []
     jobs = [(name, cfg, seed) for name, cfg in variants for seed in range(args.seeds)]

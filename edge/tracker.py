@@ -232,17 +232,16 @@ class Tracker:
         return Selection(int(cands[0]), deck, switched, True, False,
                          list(reversed(self.history)))
 
-    def retrieval_confidence(self, sel: Selection, top: np.ndarray, top_sims: np.ndarray
-                             ) -> float:
-        """The margin of the chosen reference's similarity over the best top-K reference of
-        another place (farther than `place_radius_m`, or on another deck). Margin 0 (a tie
-        between two places) gives half the similarity, +margin_full or more the similarity
-        itself, -margin_full or less (another place clearly better) zero; 0 when no top-K
-        reference lies on the held deck."""
+    def retrieval_confidence(self, sel: Selection, top: np.ndarray, top_sims: np.ndarray,
+                             ref_sim: float) -> float:
+        """The margin of the chosen reference's similarity (`ref_sim`) over the best top-K
+        reference of another place (farther than `place_radius_m`, or on another deck). Margin
+        0 (a tie between two places) gives half the similarity, +margin_full or more the
+        similarity itself, -margin_full or less (another place clearly better) zero; 0 when no
+        top-K reference lies on the held deck."""
         if not sel.on_deck:
             return 0.0
         cfg = self.config
-        ref_sim = self._ref_similarity(sel, top, top_sims)
         d = np.hypot(*(self.positions[top] - self.positions[sel.ref]).T)
         other = (d > cfg.place_radius_m) | (self.deck_index[top] != self.deck_index[sel.ref])
         margin = ref_sim - float(top_sims[other][0]) if other.any() else cfg.margin_full
@@ -251,14 +250,9 @@ class Tracker:
 
     def lost(self, sel: Selection, top: np.ndarray, top_sims: np.ndarray) -> tuple[bool, float]:
         """(lost, retrieval confidence) for this frame's selection."""
-        cfg = self.config
-        conf = self.retrieval_confidence(sel, top, top_sims)
-        weak = self._ref_similarity(sel, top, top_sims) < cfg.min_similarity
-        return weak or conf < cfg.lost_confidence, conf
-
-    @staticmethod
-    def _ref_similarity(sel: Selection, top: np.ndarray, top_sims: np.ndarray) -> float:
-        return float(top_sims[np.flatnonzero(top == sel.ref)[0]])
+        ref_sim = float(top_sims[np.flatnonzero(top == sel.ref)[0]])
+        conf = self.retrieval_confidence(sel, top, top_sims, ref_sim)
+        return ref_sim < self.config.min_similarity or conf < self.config.lost_confidence, conf
 
     def _near(self, refs, sims, best: float, pred, deck) -> np.ndarray:
         """Which of `refs` (similarities `sims`) are on `deck`, within the gate of the
@@ -284,5 +278,5 @@ class Tracker:
         if not keep:
             self.reset()
             return
-        self.history.append((np.array(feature, np.float32, copy=True),
-                             np.asarray(position_m, np.float64).copy(), float(azimuth)))
+        self.history.append((np.array(feature, np.float32, copy=True), position_m.copy(),
+                             float(azimuth)))

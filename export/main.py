@@ -108,12 +108,13 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
            log=lambda s: None) -> dict:
     import torch
 
-    from proteus_edge.calib.ship import CoordNorm, XHZ_DECKS, deck_exits
+    from proteus_edge.calib.ship import CoordNorm, XHZ_DECKS
     from proteus_edge.calib.shipframe import ShipFrame
     from proteus_edge.export import onnx_export as ox
     from proteus_edge.export.bundle import sign_bundle, write_manifest
     from proteus_edge.export.validate import validate_stage1_onnx
     from proteus_edge.model.data import crop_table, load_survey, load_view
+    from proteus_edge.model.evaluate import survey_exits
     from proteus_edge.model.stage1 import load_stage1, read_stage1_config
     from proteus_edge.model.stage2 import load_stage2, read_stage2_config
 
@@ -267,7 +268,8 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
                 f"{precision} stage 1 loses {loss_r1:.1f} points of R@1 and changes stage-2 "
                 f"mean error by {loss_s2:+.1f} % over the decks (tolerance {tol_r1} points, "
                 f"{tol_s2_pct} %); try --float-first-convs 1 --quant-method minmax (the "
-                f"3-channel stem in float: more exact, a little slower), or --precision fp32", report)
+                f"3-channel stem in float: more exact, a little slower), or --precision fp32",
+                report)
 
         # 6. the bundle, built beside its final place and renamed in
         stage = out.with_name(out.name + f".tmp{os.getpid()}")
@@ -301,9 +303,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
             "coord_norm": norm.to_dict(), "decks": XHZ_DECKS.to_dict(),
             # where the survey walked from deck to deck (metres): the edge tracker's deck-exit
             # rule refuses a deck change far from them
-            "deck_exits": {d: np.round(v, 3).tolist() for d, v in
-                           deck_exits(table.xy, table.deck, table.time_ms,
-                                      table.scene).items()},
+            "deck_exits": {d: np.round(v, 3).tolist() for d, v in survey_exits(table).items()},
             "calibration": {"panorama_mount_yaw_deg": float(mount_yaw),
                             "camera": camera is not None},
             "map": {"n": len(table), "dtype": np.dtype(map_dtype).name,

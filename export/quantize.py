@@ -223,9 +223,10 @@ def fold_input_quantization(model) -> bool:
     to round(x/(s q) - m/(s q)) + z. Choosing q so that K = m/(s q) is an integer (the finest
     such step at or above the calibrated one, so the calibrated range still fits) makes that
     round(x/(s q)) + (z - K): one QuantizeLinear of the raw input, and DequantizeLinear(step
-    q, zero point z) gives x_n back on the same grid. The stem's weights get zero input channels up to a multiple of 4 and the
-    quantized input a matching zero-padded channel. Returns False (graph untouched) when the
-    pattern is not there (per-channel normalization, float stem, no Conv)."""
+    q, zero point z) gives x_n back on the same grid. The stem's weights get zero input
+    channels up to a multiple of 4 and the quantized input a matching zero-padded channel.
+    Returns False (graph untouched) when the pattern is not there (per-channel normalization,
+    float stem, no Conv)."""
     import onnx
     from onnx import helper, numpy_helper
 

@@ -75,8 +75,9 @@ def closed_loop_val_error(model, norm, table, desc, feats) -> float:
 
 
 def rollout_errors(model, norm, table, desc, feats, rows, tracker_config=None) -> np.ndarray:
-    """`rows` (crops of one split, every yaw) walked in closed loop as the device does, each
-    (scene, yaw) in frame order, the database being the same rows minus the query crop itself:
+    """`rows` (crops of one split, every yaw) walked in closed loop with the device's tracker
+    (without the deck-exit rule and the whole-map held-deck reference: the database here is the
+    same rows minus the query crop itself, searched top-K only), each (scene, yaw) in frame order:
     the estimate's error vector (estimate - truth, metres) per row. Stage-2 training feeds
     these back as history errors (its own mistakes, DAgger-style)."""
     top, sims = metrics.retrieve(desc[rows], desc[rows], k=6)

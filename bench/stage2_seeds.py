@@ -83,7 +83,8 @@ def main(argv=None) -> int:
             s, _ = E.score(protocol, table, feats, runner, Q)
             m = s["mean_over_decks"]
             row[protocol] = {k: m[k] for k in ("stage1_mean", "stage2_mean", "stage2_p90",
-                                               "pinit_mean", "extrap_mean")}
+                                               "pinit_mean", "extrap_mean", "own_pinit_mean",
+                                               "own_extrap_mean", "own_ref_mean") if k in m}
             if protocol == "closed-loop":
                 row[protocol]["last_first"] = s["over_time"]["stage2"]["ratio_last_first"]
         runs.append(row)
@@ -99,11 +100,12 @@ def main(argv=None) -> int:
                                               "max": float(v.max())}
         summary[name] = entry
     print(f"{'variant':16s} {'xhz stage-2':>20s} {'closed-loop stage-2':>22s} "
-          f"{'closed-loop p_init':>20s}   (mean over {args.seeds} seeds [min, max], metres)")
+          f"{'closed-loop p_init':>20s} {'own-track p_init':>20s}   "
+          f"(mean over {args.seeds} seeds [min, max], metres)")
     for name, e in summary.items():
         cell = lambda k: f"{e[k]['mean']:.3f} [{e[k]['min']:.2f}, {e[k]['max']:.2f}]"
         print(f"{name:16s} {cell('xhz/stage2_mean'):>20s} {cell('closed-loop/stage2_mean'):>22s} "
-              f"{cell('closed-loop/pinit_mean'):>20s}")
+              f"{cell('closed-loop/pinit_mean'):>20s} {cell('closed-loop/own_pinit_mean'):>20s}")
     write_json(args.json, {"data": str(args.data), "models": str(args.models),
                            "epochs": args.epochs, "seeds": args.seeds, "runs": runs,
                            "summary": summary})

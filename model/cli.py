@@ -31,8 +31,9 @@ def register(sub) -> None:
                    help="stage-2 training r1: the paper's 4-frame tuple, real stage-1 top-K "
                         "(default), both, or the tracker's pick (best top-K on the deck)")
     p.add_argument("--history", choices=("noise", "rollout"),
-                   help="stage-2 training history errors: synthetic noise (default) or also the "
-                        "model's own closed-loop errors on the train split (DAgger-style)")
+                   help="stage-2 training history errors: synthetic noise only, or also the "
+                        "model's own closed-loop errors on the train split (DAgger-style, "
+                        "default)")
     p.add_argument("--history-noise", type=float,
                    help="scale (m) of the offset put on the previous-frame positions in training "
                         "(default 2; 0 = the paper's true history)")

@@ -70,7 +70,8 @@ def closed_loop_val_error(model, norm, table, desc, feats) -> float:
     if not len(Q["q"]):
         return float("nan")
     model.eval()
-    summary, _ = score("closed-loop", table, feats, Stage2Runner.from_model(model, norm), Q)
+    summary, _ = score("closed-loop", table, feats, Stage2Runner.from_model(model, norm), Q,
+                       own_track_baselines=False)
     return float(summary["mean_over_decks"]["stage2_mean"])
 
 
@@ -230,10 +231,35 @@ def survey_exits(table):
         deck_exits(table.xy, table.deck, table.time_ms, table.scene)
 
 
-def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None
-          ) -> tuple[dict, dict]:
+class PinitOutput:
+    """Baseline system: stage 2's similarity-weighted centroid p_init as the output."""
+
+    def __init__(self, runner):
+        self.runner = runner
+
+    def __call__(self, fq, fr, pr_m, az):
+        _, p_init, w = self.runner(fq, fr, pr_m, az)
+        return p_init, p_init, w
+
+
+def extrapolation_output(fq, fr, pr_m, az):
+    """Baseline system: constant velocity from the two previous estimates (no image)."""
+    return 2 * pr_m[:, 1] - pr_m[:, 2], pr_m.mean(axis=1), np.full((len(pr_m), 3), 1 / 3)
+
+
+def reference_output(fq, fr, pr_m, az):
+    """Baseline system: the tracker's reference r1 as the output (stage 1 + tracker)."""
+    return pr_m[:, 0], pr_m.mean(axis=1), np.full((len(pr_m), 3), 1 / 3)
+
+
+def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
+          own_track_baselines: bool = True) -> tuple[dict, dict]:
     """Retrieval, stage 2 and the baselines on precomputed arrays (torch models or the exported
     ONNX ones alike): `runner(fq, fr, pr_m, az) -> (pos, p_init, weights)` in metres.
+    In closed-loop and separate-run the baselines come twice: `extrap` and `pinit` computed on
+    stage 2's own track (one step: what this frame would be given stage 2's history), and, with
+    `own_track_baselines`, `own_extrap`, `own_pinit` and `own_ref` (the tracker's reference),
+    each a whole system walking the loop on its own estimates, as a device running it would.
     Returns the per-deck summary and the per-query arrays."""
     q, q_xy, q_feat, q_deck, q_yaw = Q["q"], Q["q_xy"], Q["q_feat"], Q["q_deck"], Q["q_yaw"]
     seq, order = Q["seq"], Q["order"]
@@ -257,13 +283,20 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None
         extrap[ok] = 2 * table.xy[h1[ok]] - table.xy[h2[ok]]
         coarse, consistent, r1_xy = ~ok, ok, stage1_xy
     else:
-        cl = closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, Q["db_deck"],
-                         db_feat, db_yaw, tracker_config, Q.get("exits"),
-                         metrics.best_per_group(Q["q_desc"], Q["db_desc"], Q["db_deck"]))
+        deck_best = metrics.best_per_group(Q["q_desc"], Q["db_desc"], Q["db_deck"])
+        walk = lambda system: closed_loop(system, q_feat, q_yaw, seq, order, top, sims, db_xy,
+                                          Q["db_deck"], db_feat, db_yaw, tracker_config,
+                                          Q.get("exits"), deck_best)
+        cl = walk(runner)
         est, pinit, extrap, coarse, wts, hist, consistent, r1_xy = (
             cl[k] for k in ("est", "pinit", "extrap", "coarse", "wts", "hist", "consistent",
                             "r1_xy"))
-    errs = _errors({"stage1": stage1_xy, "stage2": est, "extrap": extrap, "pinit": pinit}, q_xy)
+    estimates = {"stage1": stage1_xy, "stage2": est, "extrap": extrap, "pinit": pinit}
+    if protocol != "xhz" and own_track_baselines:
+        for name, system in (("own_extrap", extrapolation_output),
+                             ("own_pinit", PinitOutput(runner)), ("own_ref", reference_output)):
+            estimates[name] = walk(system)["est"]
+    errs = _errors(estimates, q_xy)
     summary = metrics.summarize(q_deck, hit1, hit5, errs)
     summary["n_coarse"] = int(coarse.sum())
     summary["n_confirmed"] = int((consistent & ~coarse).sum())   # stage 2 on an agreeing track

@@ -29,6 +29,12 @@ v1 ~ 0 (r1 and r2 at the same place) falls back to e_x = (1, 0); theta is 0 for 
 pair; distances use a clamped sqrt so gradients stay finite.
 Azimuths enter psi_yaw divided by 180 (a fixed rescale of psi_yaw's first layer, equivalent to
 feeding degrees, but better conditioned for AdamW).
+Lengths in metres (`unit_m`, metres per normalized unit, = coord_norm scale / 2): the pair
+descriptors' dx, dy, d enter psi_pair multiplied by unit_m, and psi_reg's delta_local is divided
+by it, so both sides stay in the paper's normalized space. Again a fixed rescale of a first and a
+last layer (the same function family), but on a 160 m vessel a 0.25 m step is 0.003 normalized
+units, which psi_pair's default-initialized first layer barely sees. unit_m = 1 is the plain
+network (models trained before it existed load so).
 
 Models folder: M/stage2.pt (state dict) + M/stage2.json (dims, tau, ablation, coord_norm).
 """
@@ -117,13 +123,15 @@ def local_frame(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 class Stage2Model(nn.Module):
     def __init__(self, feature_dim: int, dim: int = 768, heads: int = 8, tau: float = 10.0,
-                 ablate: str | None = None, pair_dim: int = 384, yaw_dim: int = 128):
+                 ablate: str | None = None, pair_dim: int = 384, yaw_dim: int = 128,
+                 unit_m: float = 1.0):
         super().__init__()
         if ablate not in (None, *ABLATIONS):
             raise UserError(f"unknown ablation {ablate!r}; choose one of {', '.join(ABLATIONS)}")
         self.feature_dim, self.dim, self.heads, self.tau = feature_dim, dim, heads, float(tau)
         self.ablate = ablate
         self.pair_dim, self.yaw_dim = pair_dim, yaw_dim
+        self.unit_m = float(unit_m)
         self.phi = nn.Linear(feature_dim, dim)
         self.self_att = Attention(dim, heads)
         self.self_norm = nn.LayerNorm(dim)
@@ -157,12 +165,14 @@ class Stage2Model(nn.Module):
 
         parts = [f_att]
         if self.ablate != "geo":
-            g = self.psi_pair(pair_descriptors(p))                 # [N, 3, 384]
+            g = pair_descriptors(p)
+            g = torch.cat([g[..., :3] * self.unit_m, g[..., 3:]], dim=-1)   # lengths in metres
+            g = self.psi_pair(g)                                   # [N, 3, 384]
             parts.append(self.psi_geo(g.flatten(1)))
         parts.append(p_init)
         if self.ablate != "azi":
             parts.append(self.psi_yaw(azimuths / 180.0))
-        delta = self.psi_reg(torch.cat(parts, dim=-1))
+        delta = self.psi_reg(torch.cat(parts, dim=-1)) / self.unit_m   # metres -> normalized
         if self.ablate == "azi":   # keep `azimuths` a graph input so every variant has one contract
             delta = delta + 0.0 * azimuths[:, :2]
         if self.ablate == "loc":
@@ -175,7 +185,7 @@ class Stage2Model(nn.Module):
     def config(self) -> dict:
         return {"feature_dim": self.feature_dim, "dim": self.dim, "heads": self.heads,
                 "tau": self.tau, "ablate": self.ablate, "pair_dim": self.pair_dim,
-                "yaw_dim": self.yaw_dim,
+                "yaw_dim": self.yaw_dim, "unit_m": self.unit_m,
                 "inputs": {"query_feature": ["N", self.feature_dim],
                            "ref_features": ["N", 3, self.feature_dim],
                            "ref_positions": ["N", 3, 2], "azimuths": ["N", 4]},
@@ -217,6 +227,6 @@ def load_stage2(models_dir: str | Path) -> Stage2Model:
         raise UserError(f"{weights} is missing")
     model = Stage2Model(int(cfg["feature_dim"]), int(cfg["dim"]), int(cfg["heads"]),
                         float(cfg["tau"]), cfg.get("ablate"), int(cfg.get("pair_dim", 384)),
-                        int(cfg.get("yaw_dim", 128)))
+                        int(cfg.get("yaw_dim", 128)), float(cfg.get("unit_m", 1.0)))
     model.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
     return model.eval()

@@ -47,15 +47,19 @@ STAGE2_DEFAULTS = {
     # history errors: "noise" (the synthetic offsets above) or "rollout": from epoch 2 on, a
     # `rollout_share` of tuples get the errors the model itself made walking the train split in
     # closed loop the epoch before (DAgger-style; beyond paper), the rest the synthetic noise.
-    # Neither "rollout" nor r1_source "tracker" is the default: measured with
-    # scratch runs of train_stage2 + score (as bench/stage2_seeds.py does) on an earlier demo vessel (3 epochs, test split, mean over
-    # seeds), closed-loop stage-2 mean: default 1.29 m (4 seeds, 1.18-1.36), rollout 1.33 m
-    # (3 seeds), tracker r1 (r1_random 0.2) 1.24 m (3 seeds) but true-history xhz 2.2 m vs
-    # 0.82 m (it collapses to p_init). Seed spread exceeds every difference.
-    "history": "noise", "rollout_share": 0.5,
+    # "rollout" is the default since lengths enter in metres (bench/stage2_seeds.py, demo
+    # vessel, 3 epochs, 3 seeds, test split): closed loop 1.15 m [1.12, 1.19] vs noise only
+    # 1.20 m [1.19, 1.22], xhz 0.57 vs 0.62 m; val closed loop 0.89 / 0.90 vs 0.93 / 0.99 m
+    # (seeds 0, 1); +7 s of training. With normalized lengths it did not help (1.45 vs 1.32 m).
+    # r1_source "tracker" (1.17 m with rollout) and rollout_share 1.0 (1.21 m) were no better.
+    "history": "rollout", "rollout_share": 0.5,
     # CPU default: an epoch is a random subset of this many tuples (bounded time on 2 cores);
     # None = every tuple every epoch, as the paper.
     "tuples_per_epoch": 1600,
+    # "metres": stage2.Stage2Model's unit_m = coord_norm scale / 2 (lengths enter and leave the
+    # network in metres); "normalized": the plain network. bench/stage2_seeds.py, demo vessel,
+    # 3 epochs, 3 seeds, test split: xhz 0.62 vs 0.87 m, closed loop 1.20 vs 1.27 m.
+    "lengths_in": "metres",
 }
 PAPER_SCHEDULE = {"epochs": 300, "lr": 2e-5, "warmup_frac": 0.1, "tuples_per_epoch": None}
 
@@ -167,7 +171,9 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
     cfg = STAGE2_DEFAULTS | {k: v for k, v in cfg.items() if v is not None or k in ("ablate", "tuples_per_epoch")}
     rng = np.random.default_rng(cfg["seed"])
     torch.manual_seed(cfg["seed"])
-    model = Stage2Model(feats.shape[1], cfg["dim"], cfg["heads"], cfg["tau"], cfg["ablate"])
+    unit_m = norm.scale / 2.0 if cfg["lengths_in"] == "metres" else 1.0
+    model = Stage2Model(feats.shape[1], cfg["dim"], cfg["heads"], cfg["tau"], cfg["ablate"],
+                        unit_m=unit_m)
     sampler = TupleSampler(table, desc, norm, cfg)
     if not len(sampler):
         from proteus_edge.errors import UserError

@@ -112,15 +112,19 @@ def plot_floorplans(run: dict, map_xy: np.ndarray, map_deck: np.ndarray, y_offse
 
 
 def _table(eval_report: dict) -> str:
+    # extrap / p_init: one step on stage 2's track; "own track": each baseline walking the
+    # loop on its own estimates (closed-loop and separate-run only)
     rows = ["| deck | n | R@1 | R@5 | Stage1 mean | Stage2 mean | Stage1 p90 | Stage2 p90 | "
-            "extrap mean | p_init mean |", "|---|---|---|---|---|---|---|---|---|---|"]
+            "extrap mean | p_init mean | own-track extrap | own-track p_init | "
+            "own-track reference |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     decks = dict(eval_report.get("decks", {}))
     decks["mean"] = eval_report.get("mean_over_decks", {})
     for deck, e in decks.items():
         g = lambda k, d=3: "–" if e.get(k) is None else f"{e[k]:.{d}f}"
         rows.append(f"| {deck} | {e.get('n', '')} | {g('r1', 1)} | {g('r5', 1)} | "
                     f"{g('stage1_mean')} | {g('stage2_mean')} | {g('stage1_p90')} | "
-                    f"{g('stage2_p90')} | {g('extrap_mean')} | {g('pinit_mean')} |")
+                    f"{g('stage2_p90')} | {g('extrap_mean')} | {g('pinit_mean')} | "
+                    f"{g('own_extrap_mean')} | {g('own_pinit_mean')} | {g('own_ref_mean')} |")
     return "\n".join(rows)
 
 

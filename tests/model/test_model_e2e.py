@@ -80,6 +80,8 @@ def test_eval_protocols(trained, protocol):
         assert 2 * 4 <= r["n_coarse"] < n
         assert 0 <= r["n_confirmed"] <= n - r["n_coarse"]
         assert set(r["over_time"]["stage2"]) >= {"first_quarter_mean", "last_quarter_mean"}
+        own = ("own_extrap_mean", "own_pinit_mean", "own_ref_mean", "own_pinit_p90")
+        assert all(np.isfinite(r["mean_over_decks"][k]) for k in own)
     assert "| efficientnet_lite0 | tra |" in r["markdown"]
 
 

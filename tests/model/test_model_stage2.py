@@ -164,3 +164,27 @@ def test_save_load_roundtrip(tmp_path):
     import json
     cfg = json.loads((tmp_path / "stage2.json").read_text())
     assert cfg["tau"] == 10.0 and cfg["ablate"] == "azi" and cfg["coord_norm"]["scale"] == 160.0
+
+
+def test_metre_lengths_are_a_fixed_rescale_of_the_papers_network(tmp_path):
+    """unit_m (metres per normalized unit) only rescales psi_pair's length inputs and psi_reg's
+    output: the same function as the paper's network with those weights scaled."""
+    u = 80.0
+    torch.manual_seed(0)
+    metric = Stage2Model(F, dim=48, heads=4, unit_m=u).eval()
+    plain = Stage2Model(F, dim=48, heads=4).eval()
+    plain.load_state_dict(metric.state_dict())
+    args = inputs(6, seed=5)
+    with torch.no_grad():
+        unscaled = plain(*args)[0]
+        plain.psi_pair[0].weight[:, :3] *= u          # dx, dy, d enter in metres
+        plain.psi_reg[-1].weight /= u                 # delta leaves in metres
+        plain.psi_reg[-1].bias /= u
+        a, b = metric(*args)[0], plain(*args)[0]
+    assert torch.allclose(a, b, atol=1e-5)
+    assert not torch.allclose(a, unscaled, atol=1e-3)   # the rescale does change the function
+    save_stage2(metric, tmp_path, {"min": [0.0, -80.0], "scale": 2 * u})
+    back = load_stage2(tmp_path)
+    assert back.unit_m == u
+    with torch.no_grad():
+        assert torch.allclose(back(*args)[0], a)

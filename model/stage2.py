@@ -36,7 +36,7 @@ last layer (the same function family), but on a 160 m vessel a 0.25 m step is 0.
 units, which psi_pair's default-initialized first layer barely sees. unit_m = 1 is the plain
 network (models trained before it existed load so).
 
-Models folder: M/stage2.pt (state dict) + M/stage2.json (dims, tau, ablation, coord_norm).
+Models folder: M/stage2.pt (state dict) + M/stage2.json (dims, tau, ablation, unit_m, coord_norm).
 """
 from __future__ import annotations
 

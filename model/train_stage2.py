@@ -38,8 +38,10 @@ STAGE2_DEFAULTS = {
     "epochs": 12, "batch": 16, "lr": 3e-4, "weight_decay": 1e-4, "warmup_frac": 0.1,
     "min_lr": 1e-7, "dim": 768, "heads": 8, "tau": 10.0, "ablate": None,
     "lambda_abs": 1.0, "lambda_geo": 0.2, "lambda_cons": 0.3, "rho": 0.1,
-    # history noise (metres, beyond paper): on the demo vessel, 3 epochs, closed-loop stage-2
-    # mean 1.84 / 1.38 / 1.18 m at 0 / 1 / 2 m (true-history xhz 0.37 / 0.55 / 0.77 m)
+    # history noise (metres, beyond paper): on an earlier demo vessel, normalized lengths, no
+    # rollout, 3 epochs, closed-loop stage-2 mean 1.84 / 1.38 / 1.18 m at 0 / 1 / 2 m
+    # (true-history xhz 0.37 / 0.55 / 0.77 m); with metre lengths 1 / 2 / 3 m gave closed loop
+    # 1.37 / 1.20 / 1.19 m, xhz 0.46 / 0.62 / 0.77 m (3 seeds)
     "r1_source": "retrieval", "topk": 5, "r1_random": 0.2, "history_noise": 2.0, "seed": 0,
     # the best epoch by the val split walked as on the device ("closed-loop") or with the
     # paper's true history ("true-history")

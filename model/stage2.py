@@ -165,9 +165,8 @@ class Stage2Model(nn.Module):
 
         parts = [f_att]
         if self.ablate != "geo":
-            g = pair_descriptors(p)
-            g = torch.cat([g[..., :3] * self.unit_m, g[..., 3:]], dim=-1)   # lengths in metres
-            g = self.psi_pair(g)                                   # [N, 3, 384]
+            # the pairs of the positions in metres: dx, dy, d scale, theta does not
+            g = self.psi_pair(pair_descriptors(p * self.unit_m))   # [N, 3, 384]
             parts.append(self.psi_geo(g.flatten(1)))
         parts.append(p_init)
         if self.ablate != "azi":

@@ -26,8 +26,9 @@ from proteus_edge.report import write_json
 
 PRESETS = {
     # The sample vessel of the README.
-    # Stage 2 for 3 epochs: on two cores the default 12 take ~10 min alone, and the demo's
-    # budget is 30 min for everything (a fresh make demo measured 18.5 min with 3).
+    # Stage 2 for 3 epochs. The default 12 take 206 s against 41 s for 3 (one core, the demo
+    # vessel's features cached) and were no better on one seed: closed loop 1.46 vs 1.30 m on
+    # test, 0.97 vs 1.05 m on val. The demo's budget is 30 min for everything (19.5 min with 3).
     # int8 at the export defaults (int8 stem, percentile calibration) on this vessel: R@1
     # +2.4 points, stage-2 mean error -2.4 % over the decks, inside the default tolerances.
     "demo": {"seed": 7, "sim": [], "train": ["--epochs", "3"], "export": [],

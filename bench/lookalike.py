@@ -5,13 +5,15 @@ reference lands and how much more similar it is than the best map crop at the tr
     python bench/lookalike.py [--data .cache/vessel-demo-7] [--models .cache/models-demo-7]
         [--json PATH]
 
-Per split: the share of queries whose top-1 is right (<= 0.5 m, the recall radius), on the
-same deck 0.5-12 m away (the corridors repeat a 3 m door module, so these cluster at 3, 6, 9 m),
-farther on the same deck, or on another deck (L1-L3 share one floor plan); a histogram of the
-same-deck distances in 1 m bins; and the similarity gap, top-1 cosine minus the best cosine of a
-map crop within 0.5 m of the truth on its deck (beside, for scale, the top-1 minus the fifth
-best cosine). A gap near zero means the descriptor cannot
-tell the place from its look-alike: only the track (the previous estimates) can.
+Per split, pooled over the decks (eval's R@1 is the mean over decks):
+- the share of queries whose top-1 is right (<= 0.5 m, the recall radius), on the same deck
+  0.5-12 m away (the corridors repeat a 3 m door module), farther on the same deck, or on
+  another deck (L1-L3 share one floor plan);
+- a histogram of those same-deck distances in 1 m bins;
+- the similarity gap of a wrong top-1: its cosine minus the best cosine of a map crop within
+  0.5 m of the truth on its deck, beside (for scale) the top-1 minus the fifth-best cosine.
+A gap near zero means the descriptor cannot tell the place from its look-alike: only the track
+(the previous estimates) can.
 """
 from __future__ import annotations
 
@@ -69,6 +71,7 @@ def main(argv=None) -> int:
         sys.exit(f"lookalike: {args.models} has no stage 1 (run `make demo` or "
                  "`proteus-edge train` first)")
     from proteus_edge.model import evaluate as E
+    from proteus_edge.model.metrics import l2_normalize
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.encode import DEFAULT_CACHE
     from proteus_edge.model.train import survey_features
@@ -81,7 +84,7 @@ def main(argv=None) -> int:
     for split in ("val", "test"):
         Q = E.survey_queries(table, desc, feats, split)
         s = lookalike_summary(Q["q_xy"], Q["q_deck"], Q["db_xy"], Q["db_deck"],
-                              Q["q_desc"] @ Q["db_desc"].T)
+                              l2_normalize(Q["q_desc"]) @ l2_normalize(Q["db_desc"]).T)
         report["splits"][split] = s
         print(f"{split}: n {s['n']}  top-1 right {s['top1_right_pct']} %, same deck "
               f"0.5-{NEAR_M:.0f} m {s['top1_same_deck_near_pct']} %, farther "

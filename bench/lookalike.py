@@ -71,9 +71,9 @@ def main(argv=None) -> int:
         sys.exit(f"lookalike: {args.models} has no stage 1 (run `make demo` or "
                  "`proteus-edge train` first)")
     from proteus_edge.model import evaluate as E
-    from proteus_edge.model.metrics import l2_normalize
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.encode import DEFAULT_CACHE
+    from proteus_edge.model.metrics import l2_normalize
     from proteus_edge.model.train import survey_features
     from proteus_edge.report import write_json
 

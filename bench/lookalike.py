@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-RIGHT_M = 0.5       # the recall radius of the protocols
+from proteus_edge.model.metrics import POSITIVE_RADIUS_M as RIGHT_M, l2_normalize
 NEAR_M = 12.0       # "a few modules away" on the same deck
 
 
@@ -73,7 +73,6 @@ def main(argv=None) -> int:
     from proteus_edge.model import evaluate as E
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.encode import DEFAULT_CACHE
-    from proteus_edge.model.metrics import l2_normalize
     from proteus_edge.model.train import survey_features
     from proteus_edge.report import write_json
 

@@ -4,7 +4,7 @@ Per frame: query crop in the map's geometry (a panorama: the crop at the mount y
 cached remap tables; a perspective camera: its precomputed undistort-and-reproject tables) ->
 stage 1 (descriptor + feature, one pass) -> exact top-K cosine search (one matrix-vector product
 against the precomputed float32 map matrix) -> the tracker (edge/tracker.py: deck with hysteresis
-and the deck-exit rule, reference re-ranked by the track, history kept honest) -> stage 2 with
+and the deck-exit rule, the best reference on the held deck, history kept honest) -> stage 2 with
 the rolling two-frame history (features, *estimated* positions, azimuths) -> confidence and
 status.
 

@@ -92,8 +92,10 @@ class Steps:
 
 # The code each cached step runs (folders of the installed package): a change to it re-runs the
 # step, so cached results do not outlive the code that made them. The thin trunk
-# (proteus_edge/: CLI, XHZ reader) is left out, so a trunk change re-runs nothing.
-STEP_CODE = {"sim": ("sim", "calib"), "train": ("model", "calib"),
+# (proteus_edge/: CLI, XHZ reader) is left out, so a trunk change re-runs nothing. Training
+# walks the device's tracker (edge/tracker.py: rollouts, closed-loop epoch selection), so it
+# depends on edge/ too.
+STEP_CODE = {"sim": ("sim", "calib"), "train": ("model", "edge", "calib"),
              "eval": ("model", "edge", "calib"), "export": ("export", "model", "edge", "calib")}
 
 

@@ -1,9 +1,10 @@
 """How much of stage 1's failure is the vessel's look-alikes: for the yaw-0 queries of the
-survey's val and test splits (the eval protocols' queries and databases), where the top-1
-reference lands and how much more similar it is than the best map crop at the true place.
+survey's val and test splits (the eval protocols' queries and databases, retrieving with the
+models folder's views, or `--views`), where the top-1 reference lands and how much more similar
+it is than the best map crop at the true place.
 
     python bench/lookalike.py [--data .cache/vessel-demo-7] [--models .cache/models-demo-7]
-        [--json PATH]
+        [--views 0,180] [--json PATH]
 
 Per split, pooled over the decks (eval's R@1 is the mean over decks):
 - the share of queries whose top-1 is right (<= 0.5 m, the recall radius), on the same deck
@@ -65,6 +66,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=Path(".cache/vessel-demo-7"))
     ap.add_argument("--models", type=Path, default=Path(".cache/models-demo-7"))
     ap.add_argument("--cache", type=Path, default=None, help="frozen-activation cache")
+    ap.add_argument("--views", help="retrieval view offsets, e.g. 0 (the single crop) or 0,180 "
+                                    "(default: the models folder's)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     if not (args.models / "stage1.json").is_file():
@@ -73,15 +76,25 @@ def main(argv=None) -> int:
     from proteus_edge.model import evaluate as E
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.encode import DEFAULT_CACHE
+    from proteus_edge.model.stage2 import read_stage2_config, view_offsets
     from proteus_edge.model.train import survey_features
     from proteus_edge.report import write_json
+    from proteus_edge.views import parse_offsets
+
+    try:
+        views = parse_offsets(args.views) if args.views else \
+            view_offsets(read_stage2_config(args.models))
+    except ValueError as exc:
+        sys.exit(f"lookalike: {exc}")
 
     ds = load_survey(args.data)
     table = crop_table(ds)
     desc, feats = survey_features(args.models, ds, table, args.cache or DEFAULT_CACHE)
-    report = {"data": str(args.data), "models": str(args.models), "splits": {}}
+    report = {"data": str(args.data), "models": str(args.models), "view_offsets": list(views),
+              "splits": {}}
+    print(f"retrieval views: {list(views)}")
     for split in ("val", "test"):
-        Q = E.survey_queries(table, desc, feats, split)
+        Q = E.survey_queries(table, desc, feats, split, views)
         s = lookalike_summary(Q["q_xy"], Q["q_deck"], Q["db_xy"], Q["db_deck"],
                               l2_normalize(Q["q_desc"]) @ l2_normalize(Q["db_desc"]).T)
         report["splits"][split] = s

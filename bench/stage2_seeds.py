@@ -7,8 +7,10 @@ training options, each trained on one shared stage 1 and scored under `xhz` and 
 One seed's stage-2 figure moves by tens of percent on the demo vessel (208 test queries, a
 3-epoch CPU schedule), so an ordering of variants is only read from means over seeds. A
 variant is an ablation name (geo, loc, azi), `full`, or `name=JSON` with stage-2 config
-overrides, e.g. `rollout={"history": "rollout"}`. The stage-1 model of --models is used as it
-is (its features through the frozen-activation cache)."""
+overrides, e.g. `rollout={"history": "rollout"}` or `single={"view_offsets": [0]}` (the
+retrieval views: each variant is trained and scored with its own). The stage-1 model of
+--models is used as it is (its features through the frozen-activation cache). The last column
+is the closed-loop over xhz ratio of stage 2 (#3's target: at most 1.25)."""
 from __future__ import annotations
 
 import argparse
@@ -33,12 +35,24 @@ def parse_variant(text: str) -> tuple[str, dict]:
     raise SystemExit(f"stage2_seeds: unknown variant {text!r} (full, geo, loc, azi or name=JSON)")
 
 
+def split_variants(text: str) -> list[str]:
+    """Split on the commas that are not inside a JSON object or list."""
+    parts, depth, cur = [], 0, ""
+    for ch in text:
+        depth += (ch in "{[") - (ch in "}]")
+        if ch == "," and depth == 0:
+            parts.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    return parts + [cur]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=Path(".cache/vessel-demo-7"))
     ap.add_argument("--models", type=Path, default=Path(".cache/models-demo-7"))
-    ap.add_argument("--variants", default="full,geo,loc,azi",
-                    help="comma-separated; at most one name=JSON variant, the last one")
+    ap.add_argument("--variants", default="full,geo,loc,azi", help="comma-separated")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--cache", type=Path, default=None, help="frozen-activation cache")
@@ -48,10 +62,7 @@ def main(argv=None) -> int:
     if not (args.models / "stage1.json").is_file():
         sys.exit(f"stage2_seeds: {args.models} has no stage 1 (run `make demo` or "
                  "`proteus-edge train` first)")
-    parts = args.variants.split(",")
-    first_json = next((i for i, p in enumerate(parts) if "=" in p), len(parts))
-    parts = parts[:first_json] + ([",".join(parts[first_json:])] if first_json < len(parts) else [])
-    variants = [parse_variant(p) for p in parts]
+    variants = [parse_variant(p) for p in split_variants(args.variants)]
 
     import torch
 
@@ -69,7 +80,7 @@ def main(argv=None) -> int:
     table = crop_table(ds)
     desc, feats = survey_features(args.models, ds, table, args.cache or DEFAULT_CACHE)
     norm = CoordNorm.from_dict(read_stage2_config(args.models)["coord_norm"])   # as trained
-    Q = E.survey_queries(table, desc, feats, "test")
+    queries = {}        # per retrieval views
     runs = []
     jobs = [(name, cfg, seed) for name, cfg in variants for seed in range(args.seeds)]
     for name, cfg, seed in progress(jobs, total=len(jobs), description="stage-2 variants"):
@@ -79,6 +90,11 @@ def main(argv=None) -> int:
         row = {"variant": name, "seed": seed, "train_s": round(time.time() - t0, 1),
                "best_epoch": rep["best_epoch"]}
         runner = E.Stage2Runner.from_model(model, norm)
+        views = tuple(rep["cfg"]["view_offsets"])
+        if views not in queries:
+            queries[views] = E.survey_queries(table, desc, feats, "test", views)
+        Q = queries[views]
+        row["view_offsets"] = list(views)
         for protocol in ("xhz", "closed-loop"):
             s, _ = E.score(protocol, table, feats, runner, Q)
             m = s["mean_over_decks"]
@@ -87,6 +103,7 @@ def main(argv=None) -> int:
                                                "own_extrap_mean", "own_ref_mean") if k in m}
             if protocol == "closed-loop":
                 row[protocol]["last_first"] = s["over_time"]["stage2"]["ratio_last_first"]
+        row["ratio_closed_loop_xhz"] = row["closed-loop"]["stage2_mean"] / row["xhz"]["stage2_mean"]
         runs.append(row)
 
     summary = {}
@@ -98,14 +115,18 @@ def main(argv=None) -> int:
                 v = np.array([r[protocol][key] for r in rows])
                 entry[f"{protocol}/{key}"] = {"mean": float(v.mean()), "min": float(v.min()),
                                               "max": float(v.max())}
+        v = np.array([r["ratio_closed_loop_xhz"] for r in rows])
+        entry["ratio_closed_loop_xhz"] = {"mean": float(v.mean()), "min": float(v.min()),
+                                          "max": float(v.max())}
         summary[name] = entry
     print(f"{'variant':16s} {'xhz stage-2':>20s} {'closed-loop stage-2':>22s} "
-          f"{'closed-loop p_init':>20s} {'own-track p_init':>20s}   "
+          f"{'closed-loop p_init':>20s} {'own-track p_init':>20s} {'closed/xhz':>20s}   "
           f"(mean over {args.seeds} seeds [min, max], metres)")
     for name, e in summary.items():
         cell = lambda k: f"{e[k]['mean']:.3f} [{e[k]['min']:.2f}, {e[k]['max']:.2f}]"
         print(f"{name:16s} {cell('xhz/stage2_mean'):>20s} {cell('closed-loop/stage2_mean'):>22s} "
-              f"{cell('closed-loop/pinit_mean'):>20s} {cell('closed-loop/own_pinit_mean'):>20s}")
+              f"{cell('closed-loop/pinit_mean'):>20s} {cell('closed-loop/own_pinit_mean'):>20s} "
+              f"{cell('ratio_closed_loop_xhz'):>20s}")
     write_json(args.json, {"data": str(args.data), "models": str(args.models),
                            "epochs": args.epochs, "seeds": args.seeds, "runs": runs,
                            "summary": summary})

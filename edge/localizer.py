@@ -1,9 +1,11 @@
 """The two-stage localizer on ONNX Runtime, per the bundle contract (edge/README.md).
 
-Per frame: query crop in the map's geometry (a panorama: the crop at the mount yaw through the
-cached remap tables; a perspective camera: its precomputed undistort-and-reproject tables) ->
-stage 1 (descriptor + feature, one pass) -> exact top-K cosine search (one matrix-vector product
-against the precomputed float32 map matrix) -> the tracker (edge/tracker.py: deck with hysteresis
+Per frame: query crop in the map's geometry (a panorama: the crop at the mount yaw, and one at
+each further view offset of the manifest's `retrieval`, through the cached remap tables; a
+perspective camera: its precomputed undistort-and-reproject tables) -> stage 1 (descriptor +
+feature, one batched pass over the views) -> exact top-K cosine search (one matrix-vector product
+against the precomputed float32 map matrix: place descriptors of proteus_edge.views for a
+panorama, the crop descriptors for a perspective camera's single view) -> the tracker (edge/tracker.py: deck with hysteresis
 and the deck-exit rule, the best reference on the held deck, history kept honest) -> stage 2 with
 the rolling two-frame history (features, *estimated* positions, azimuths) -> confidence and
 status.
@@ -30,6 +32,7 @@ from proteus_edge.edge.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUT
                                       Bundle)
 from proteus_edge.edge.tracker import DeckVote, Tracker, TrackerConfig  # noqa: F401 (re-export)
 from proteus_edge.errors import UserError
+from proteus_edge.views import SINGLE, place_descriptors, query_place
 
 log = logging.getLogger("proteus_edge.edge.localizer")
 
@@ -126,6 +129,11 @@ class Localizer:
                                                        calibration.get("pano_yaw_deg", 0.0)))
         self.pano_spec = CropSpec(self.pano_yaw_deg, self.spec0.pitch_deg, self.spec0.hfov_deg,
                                   self.spec0.width, self.spec0.height)
+        self.view_offsets = self._load_view_offsets()
+        # the panorama's crops: the boresight first (its feature goes to stage 2), then the views
+        self.pano_specs = [CropSpec((self.pano_yaw_deg + off) % 360.0, self.spec0.pitch_deg,
+                                    self.spec0.hfov_deg, self.spec0.width, self.spec0.height)
+                           for off in self.view_offsets]
         self.camera = self._load_camera()
         self._camera_crops: dict[tuple[int, int], object] = {}
 
@@ -152,9 +160,10 @@ class Localizer:
         # --- per-frame buffers, allocated once
         h, w = self.spec0.height, self.spec0.width
         self._crop = np.empty((h, w, 3), np.uint8)
+        self._view_crops = [np.empty((h, w, 3), np.uint8) for _ in self.view_offsets[1:]]
         self._rgb = np.empty((h, w, 3), np.uint8)
         self._hwc = np.empty((h, w, 3), np.float32)
-        self._input = np.empty((1, 3, h, w), np.float32)
+        self._input = np.empty((len(self.view_offsets), 3, h, w), np.float32)
         self._sims = np.empty(len(self.positions), np.float32)
         f = self.features.shape[1]
         self._qf = np.empty((1, f), np.float32)
@@ -183,6 +192,18 @@ class Localizer:
         except UserError as exc:
             log.warning("calib.yaml unusable (%s): perspective sources will be refused", exc)
             return None
+
+    def _load_view_offsets(self) -> tuple[int, ...]:
+        """The manifest's retrieval views; a bundle without them retrieves with one crop."""
+        got = (self.bundle.manifest.get("retrieval") or {}).get("view_offsets_deg", list(SINGLE))
+        try:
+            offsets = tuple(int(v) % 360 for v in got)
+        except (TypeError, ValueError):
+            offsets = ()
+        if not offsets or offsets[0] != 0:
+            raise UserError(f"bundle {self.bundle.path}: manifest retrieval.view_offsets_deg "
+                            f"{got!r} must list degrees starting with 0; re-export the bundle")
+        return offsets
 
     def _check_sessions(self) -> None:
         where = f"bundle {self.bundle.path}"
@@ -241,6 +262,17 @@ class Localizer:
                             "deck table")
         norms = np.linalg.norm(desc, axis=1, keepdims=True)
         self.descriptors = np.ascontiguousarray(desc / np.maximum(norms, 1e-12))
+        # panorama queries: each map crop's place descriptor over the manifest's views
+        self.places = None
+        if len(self.view_offsets) > 1:
+            partners = np.asarray(data["view_partners"], np.int64) \
+                if "view_partners" in data.files else None
+            if partners is None or partners.shape != (m, len(self.view_offsets)) or \
+                    partners.min() < -1 or partners.max() >= m:
+                raise UserError(f"{path}: view_partners must be [{m}, "
+                                f"{len(self.view_offsets)}] map rows (or -1) for the "
+                                f"manifest's views {list(self.view_offsets)}; re-export")
+            self.places = np.ascontiguousarray(place_descriptors(desc, partners))
         self.features = np.ascontiguousarray(feats)
         self.positions = pos
         self.positions_norm = self.norm.normalize(pos).astype(np.float32)
@@ -275,7 +307,7 @@ class Localizer:
         """One stage-1 and one stage-2 pass: checks the output sizes against the map, and takes
         ONNX Runtime's first-run cost out of the first real frame."""
         self._input.fill(0.5)
-        desc, feat = self.stage1.run(list(STAGE1_OUTPUTS), {STAGE1_INPUT: self._input})
+        desc, feat = self.stage1.run(list(STAGE1_OUTPUTS), {STAGE1_INPUT: self._input[:1]})
         where = f"bundle {self.bundle.path}"
         if desc.shape != (1, self.descriptors.shape[1]):
             raise UserError(f"{where}: stage1 descriptor is {list(desc.shape)}, the map's "
@@ -335,6 +367,17 @@ class Localizer:
         azimuth = cam_crop.spec.yaw_deg if frame.azimuth_deg is None else frame.azimuth_deg
         return self._crop, azimuth
 
+    def _pano_views(self, image) -> list[np.ndarray]:
+        """The panorama's crops at the further view offsets (into reused buffers)."""
+        import cv2
+
+        h, w = image.shape[:2]
+        for spec, dst in zip(self.pano_specs[1:], self._view_crops):
+            map1, map2 = crop_maps(spec, w, h)
+            cv2.remap(image, map1, map2, interpolation=cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_WRAP, dst=dst)
+        return self._view_crops
+
     def _run_stage2(self) -> np.ndarray:
         outs = self.stage2.run(self._stage2_outputs, {"query_feature": self._qf,
                                                       "ref_features": self._rf,
@@ -349,16 +392,24 @@ class Localizer:
         cfg = self.config
         t0 = time.perf_counter()
         crop, azimuth = self.make_query(frame)
-        cv2.cvtColor(crop, cv2.COLOR_BGR2RGB, dst=self._rgb)
-        np.multiply(self._rgb, np.float32(1.0 / 255.0), out=self._hwc)
-        self._input[0] = self._hwc.transpose(2, 0, 1)
+        views = [crop]
+        if frame.kind == "pano" and self.places is not None:
+            views += self._pano_views(frame.image)
+        for n, view in enumerate(views):
+            cv2.cvtColor(view, cv2.COLOR_BGR2RGB, dst=self._rgb)
+            np.multiply(self._rgb, np.float32(1.0 / 255.0), out=self._hwc)
+            self._input[n] = self._hwc.transpose(2, 0, 1)
         t1 = time.perf_counter()
 
-        desc, feat = self.stage1.run(list(STAGE1_OUTPUTS), {STAGE1_INPUT: self._input})
+        desc, feat = self.stage1.run(list(STAGE1_OUTPUTS),
+                                     {STAGE1_INPUT: self._input[:len(views)]})
         t2 = time.perf_counter()
 
-        q = desc[0].astype(np.float32, copy=False)
-        np.dot(self.descriptors, q / max(float(np.linalg.norm(q)), 1e-12), out=self._sims)
+        if len(views) > 1:      # a place: every view of the panorama
+            np.dot(self.places, query_place(desc), out=self._sims)
+        else:
+            q = desc[0].astype(np.float32, copy=False)
+            np.dot(self.descriptors, q / max(float(np.linalg.norm(q)), 1e-12), out=self._sims)
         k = min(cfg.top_k, len(self._sims))
         top = np.argpartition(-self._sims, k - 1)[:k] if k < len(self._sims) else \
             np.arange(len(self._sims))

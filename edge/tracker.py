@@ -40,13 +40,14 @@ import numpy as np
 
 @dataclass
 class TrackerConfig:
-    # Consecutive frames voting for another deck before it flips. Longer hysteresis is a trade,
-    # measured on the demo vessel (closed-loop stage-2 mean, `proteus-edge eval`): 5 frames
-    # fixes the survey's look-alike flips (val 3.64 -> 1.73 m, test 2.15 -> 1.42 m) but holds
-    # wrong-deck starts of the inspection runs longer (separate-run 20.4 -> 20.3 m here,
-    # 15.4 -> 20.7 m on an earlier vessel); 5 only while a confirmed track holds the deck:
-    # separate-run 21.6 / 21.8 m. Kept at 3.
-    deck_switch_frames: int = 3
+    # Consecutive frames voting for another deck before it flips. Measured on the demo vessel
+    # with front-and-back retrieval (proteus_edge.views; `proteus-edge eval`, closed-loop
+    # stage-2 mean): 3 / 4 / 5 / 6 / 8 frames give separate-run 9.64 / 2.49 / 2.58 / 2.68 /
+    # 2.87 m (one inspection run flips to a look-alike deck at 3 and the deck-exit rule then
+    # holds it there); the survey's val and test splits are the same at all of them. With the
+    # single crop 3 had been best (5: separate-run 20.4 -> 20.3 m, 15.4 -> 20.7 m on an
+    # earlier vessel). 4 frames are 0.8 s at 5 Hz before a real deck change shows.
+    deck_switch_frames: int = 4
     gate_m: float = 5.0             # a reference this far from the prediction disagrees
     sim_slack: float = 0.05         # similarity below the best that re-ranking may still pick
     reset_frames: int = 5           # disagreeing frames in a row before the track restarts

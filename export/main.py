@@ -42,11 +42,11 @@ def _versions() -> dict:
             "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__}
 
 
-def _xhz_scores(table, desc, feats, runner) -> dict:
+def _xhz_scores(table, desc, feats, runner, views) -> dict:
     """The paper's test protocol, scored by model/evaluate.py's code on these arrays."""
     from proteus_edge.model.evaluate import score, survey_queries
 
-    return score("xhz", table, feats, runner, survey_queries(table, desc, feats))[0]
+    return score("xhz", table, feats, runner, survey_queries(table, desc, feats, "test", views))[0]
 
 
 def _change(a: dict, b: dict) -> dict:
@@ -116,7 +116,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
     from proteus_edge.model.data import crop_table, load_survey, load_view
     from proteus_edge.model.evaluate import survey_exits
     from proteus_edge.model.stage1 import load_stage1, read_stage1_config
-    from proteus_edge.model.stage2 import load_stage2, read_stage2_config
+    from proteus_edge.model.stage2 import load_stage2, read_stage2_config, view_offsets
 
     if precision not in PRECISIONS:
         raise UserError(f"--precision {precision}: choose one of {', '.join(PRECISIONS)}")
@@ -125,6 +125,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
     cfg1, cfg2 = read_stage1_config(models), read_stage2_config(models)
     size = tuple(int(s) for s in cfg1["input_size"])
     norm = CoordNorm.from_dict(cfg2["coord_norm"])
+    views = view_offsets(cfg2)
     ds = load_survey(data)
     table = crop_table(ds)
     work = Path(tempfile.mkdtemp(prefix="proteus-export-"))
@@ -200,8 +201,8 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
 
         # 4. parity fp32 vs bundle precision (stage-2 fp32 in both)
         runner32 = OnnxStage2Runner(s2_fp32, norm, threads)
-        score32 = _xhz_scores(table, desc32, feat32, runner32)
-        scoreq = _xhz_scores(table, descq, featq, runner32)
+        score32 = _xhz_scores(table, desc32, feat32, runner32, views)
+        scoreq = _xhz_scores(table, descq, featq, runner32, views)
         report["eval_fp32"], report[f"eval_{precision}"] = score32, scoreq
         change = _change(score32, scoreq)
         report["parity_precision"] = change
@@ -230,7 +231,8 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
             s2_int8 = quantize_model(s2_fp32, work / "stage2.int8.onnx", cal2, replace(
                 quant, method="minmax", only_prefixes=STAGE2_INT8_PREFIXES, exclude=(),
                 float_first_convs=0))
-            score_s2q = _xhz_scores(table, descq, featq, OnnxStage2Runner(s2_int8, norm, threads))
+            score_s2q = _xhz_scores(table, descq, featq, OnnxStage2Runner(s2_int8, norm, threads),
+                                    views)
             loss = 100 * (score_s2q["mean_over_decks"]["stage2_mean"]
                           / scoreq["mean_over_decks"]["stage2_mean"] - 1)
             report["stage2_int8_mean_change_pct"] = loss
@@ -247,7 +249,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
         from proteus_edge.model.evaluate import survey_queries
 
         def pooled_r1(desc):
-            Q = survey_queries(table, desc, featq)
+            Q = survey_queries(table, desc, featq, "test", views)
             top = metrics.retrieve(Q["q_desc"], Q["db_desc"], k=1)[0]
             return metrics.recall_at(Q["q_xy"], Q["db_xy"], top, 1).mean() * 100
 
@@ -282,7 +284,8 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
             np.savez(fh, descriptors=descq.astype(map_dtype), features=featq.astype(map_dtype),
                      positions=table.xy.astype(np.float32), yaw=table.yaw.astype(np.int16),
                      deck=np.array([XHZ_DECKS.by_name(d).index for d in table.deck], np.int8),
-                     source_ids=source_ids)
+                     source_ids=source_ids,
+                     view_partners=table.partners(views).astype(np.int32))
         selftest = _write_selftest_frames(stage, ds, table, size[0])
         _write_calib(stage / "calib.yaml", camera, ShipFrame(decks=XHZ_DECKS, norm=norm).to_dict(),
                      mount_yaw)
@@ -308,6 +311,9 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
                             "camera": camera is not None},
             "map": {"n": len(table), "dtype": np.dtype(map_dtype).name,
                     "descriptor_dim": int(descq.shape[1]), "feature_dim": int(featq.shape[1])},
+            # panorama queries retrieve with these views (proteus_edge.views; map.npz
+            # view_partners); a perspective camera has one view and uses the crop descriptors
+            "retrieval": {"view_offsets_deg": list(views)},
             "latency_budget_ms": LATENCY_BUDGET_MS,
             "selftest": selftest,
             # The calibrated confidence model of training (model/confidence.py), numpy-evaluable

@@ -39,6 +39,9 @@ def register(sub) -> None:
                         "(default 2; 0 = the paper's true history)")
     p.add_argument("--tuples-per-epoch", type=int,
                    help="stage-2 tuples drawn per epoch (CPU default 1600; 0 = all, as the paper)")
+    p.add_argument("--views", type=_offsets, metavar="DEG[,DEG…]",
+                   help="retrieval views: azimuth offsets of the panorama crops that describe a "
+                        "place (default 0,180: front and back; 0 = the paper's single crop)")
     p.add_argument("--stage1-from", help="with --stage 2: copy stage 1 from this models folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache", default=".cache/model", help="folder for cached frozen activations")
@@ -56,6 +59,15 @@ def register(sub) -> None:
     e.set_defaults(func=_eval)
 
 
+def _offsets(text: str) -> tuple[int, ...]:
+    from proteus_edge.views import parse_offsets
+
+    try:
+        return parse_offsets(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _train(args: argparse.Namespace) -> int:
     from proteus_edge.model.train import main
 
@@ -69,6 +81,7 @@ def _train(args: argparse.Namespace) -> int:
     s2 = {"ablate": args.ablate, "seed": args.seed}
     for key, val in (("epochs", args.epochs), ("lr", args.lr), ("r1_source", args.r1_source),
                      ("history_noise", args.history_noise), ("history", args.history),
+                     ("view_offsets", args.views),
                      ("tuples_per_epoch", None if args.tuples_per_epoch is None
                       else (args.tuples_per_epoch or None))):
         if val is not None:

@@ -16,6 +16,7 @@ import numpy as np
 
 from proteus_edge.calib.equirect import CropSpec, crop
 from proteus_edge.errors import UserError
+from proteus_edge.views import partner_rows
 from proteus_edge.xhz import YAWS, View, XHZDataset, read_image
 
 
@@ -57,6 +58,17 @@ class CropTable:
 
     def rows(self, mask: np.ndarray) -> np.ndarray:
         return np.flatnonzero(mask)
+
+    def subset(self, mask: np.ndarray) -> "CropTable":
+        rows = np.flatnonzero(mask)
+        return CropTable([self.views[r] for r in rows], self.xy[rows], self.deck[rows],
+                         self.yaw[rows], self.scene[rows], self.index[rows], self.split[rows],
+                         None if self.time_ms is None else self.time_ms[rows])
+
+    def partners(self, offsets) -> np.ndarray:
+        """[M, V]: each row's crops of the same frame at yaw + offsets (proteus_edge.views)."""
+        return partner_rows(np.char.add(np.char.add(self.scene.astype(str), "/"),
+                                        self.index.astype(str)), self.yaw, offsets)
 
     def lookup(self) -> dict[tuple[str, int, int], int]:
         """(scene, frame index, yaw) -> row."""

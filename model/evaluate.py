@@ -12,6 +12,10 @@ Reported beside stage 1 and stage 2 under every protocol: constant-velocity extr
 from the same two previous positions the network gets (no image), and p_init (the
 similarity-weighted centroid). Closed-loop protocols also report error over time (first vs last
 quarter of every sequence). Metric code is torch-free (model.metrics).
+
+Retrieval compares place descriptors (proteus_edge.views: the query crop and the crops at the
+models folder's view offsets, front and back by default); a database crop's other views count
+only where they are database crops themselves, so no query image leaks into the database.
 """
 from __future__ import annotations
 
@@ -28,9 +32,10 @@ from proteus_edge.model import confidence, metrics
 from proteus_edge.model.data import crop_table, load_survey, run_roots
 from proteus_edge.model.encode import DEFAULT_CACHE
 from proteus_edge.model.stage1 import read_stage1_config
-from proteus_edge.model.stage2 import load_stage2, read_stage2_config
+from proteus_edge.model.stage2 import load_stage2, read_stage2_config, view_offsets
 from proteus_edge.model.train import survey_features
 from proteus_edge.model.train_stage2 import history_rows
+from proteus_edge.views import SINGLE, place_descriptors
 from proteus_edge.xhz import XHZDataset
 
 PROTOCOLS = ("xhz", "closed-loop", "separate-run")
@@ -64,9 +69,9 @@ class Stage2Runner:
                 self.norm.denormalize(np.concatenate(pin)), np.concatenate(ws))
 
 
-def closed_loop_val_error(model, norm, table, desc, feats) -> float:
+def closed_loop_val_error(model, norm, table, desc, feats, views=SINGLE) -> float:
     """Mean stage-2 error of the val split walked in closed loop (the device's setting)."""
-    Q = survey_queries(table, desc, feats, "val")
+    Q = survey_queries(table, desc, feats, "val", views)
     if not len(Q["q"]):
         return float("nan")
     model.eval()
@@ -76,7 +81,8 @@ def closed_loop_val_error(model, norm, table, desc, feats) -> float:
 
 
 def rollout_errors(model, norm, table, desc, feats, rows, tracker_config=None) -> np.ndarray:
-    """`rows` (crops of one split, every yaw) walked in closed loop with the device's tracker
+    """`rows` (crops of one split, every yaw; `desc` the retrieval descriptors, place
+    descriptors when training with several views) walked in closed loop with the device's tracker
     (without the deck-exit rule and the whole-map held-deck reference: the database here is the
     same rows minus the query crop itself, searched top-K only), each (scene, yaw) in frame order:
     the estimate's error vector (estimate - truth, metres) per row. Stage-2 training feeds
@@ -164,12 +170,14 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
     table = crop_table(ds)
     desc, feats = survey_features(models_dir, ds, table, cache_dir)
     runner = Stage2Runner(models_dir)
+    views = view_offsets(runner.cfg)
     s1 = read_stage1_config(models_dir)
     out = {"protocol": protocol, "models": str(models_dir), "backbone": s1["backbone"],
-           "aggregator": s1["aggregator"], "mode": s1["mode"], "ablate": runner.cfg.get("ablate")}
+           "aggregator": s1["aggregator"], "mode": s1["mode"], "ablate": runner.cfg.get("ablate"),
+           "view_offsets": list(views)}
 
     if protocol in ("xhz", "closed-loop"):
-        queries = survey_queries(table, desc, feats, split)
+        queries = survey_queries(table, desc, feats, split, views)
     else:
         runs = run_roots(data)
         if not runs:
@@ -177,11 +185,16 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
         parts = []
         for name, root in runs.items():
             rds = XHZDataset.load(root)
-            rtable = crop_table(rds, yaws=(0,))
+            # the query crop (yaw 0) and its other views
+            rtable = crop_table(rds, yaws=sorted({v % 360 for v in views}))
             rdesc, rfeat = survey_features(models_dir, rds, rtable, cache_dir)
+            rdesc = place_descriptors(rdesc, rtable.partners(views))
+            rtable, rdesc, rfeat = rtable.subset(rtable.yaw == 0), rdesc[rtable.yaw == 0], \
+                rfeat[rtable.yaw == 0]
             parts.append((name, rtable, rdesc, rfeat))
         queries = {
-            "q": None, "db_xy": table.xy, "db_feat": feats, "db_yaw": table.yaw, "db_desc": desc,
+            "q": None, "db_xy": table.xy, "db_feat": feats, "db_yaw": table.yaw,
+            "db_desc": place_descriptors(desc, table.partners(views)),
             "db_deck": table.deck,
             "q_xy": np.concatenate([p[1].xy for p in parts]),
             "q_feat": np.concatenate([p[3] for p in parts]),
@@ -209,18 +222,23 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
     return out
 
 
-def survey_queries(table, desc, feats, split: str = "test") -> dict:
+def survey_queries(table, desc, feats, split: str = "test", views=SINGLE) -> dict:
     """Queries (yaw-0 crops of `split`) and database of the paper's protocol on the survey:
-    test: the other yaws of test + every crop of train/val; val: train + the other yaws of val."""
+    test: the other yaws of test + every crop of train/val; val: train + the other yaws of val.
+    `desc` are crop descriptors; retrieval compares place descriptors of `views` (the
+    database's from database crops only)."""
     q = np.flatnonzero((table.split == split) & (table.yaw == 0))
     if split == "test":
-        db = np.flatnonzero((table.yaw != 0) | (table.split != "test"))
+        in_db = (table.yaw != 0) | (table.split != "test")
     else:
-        db = np.flatnonzero((table.split == "train") | ((table.split == split) & (table.yaw != 0)))
+        in_db = (table.split == "train") | ((table.split == split) & (table.yaw != 0))
+    db = np.flatnonzero(in_db)
+    partners = table.partners(views)
     return {"q": q, "q_xy": table.xy[q], "q_feat": feats[q], "q_deck": table.deck[q],
-            "q_yaw": table.yaw[q], "q_desc": desc[q], "seq": table.scene[q],
-            "order": table.index[q], "db_xy": table.xy[db], "db_feat": feats[db],
-            "db_yaw": table.yaw[db], "db_deck": table.deck[db], "db_desc": desc[db],
+            "q_yaw": table.yaw[q], "q_desc": place_descriptors(desc, partners[q]),
+            "seq": table.scene[q], "order": table.index[q], "db_xy": table.xy[db],
+            "db_feat": feats[db], "db_yaw": table.yaw[db], "db_deck": table.deck[db],
+            "db_desc": place_descriptors(desc, partners[db], in_db),
             "exits": survey_exits(table)}
 
 

@@ -49,6 +49,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from proteus_edge.errors import UserError
+from proteus_edge.views import SINGLE
 
 ABLATIONS = ("geo", "loc", "azi")
 PAIRS = ((0, 1), (0, 2), (1, 2))
@@ -217,6 +218,12 @@ def read_stage2_config(models_dir: str | Path) -> dict:
     if not path.is_file():
         raise UserError(f"{path} is missing: train stage 2 first (proteus-edge train --stage 2)")
     return json.loads(path.read_text())
+
+
+def view_offsets(cfg: dict) -> tuple[int, ...]:
+    """The retrieval views (proteus_edge.views) a stage-2 config was trained with; a models
+    folder from before they existed retrieved with the single crop."""
+    return tuple(int(v) for v in cfg.get("view_offsets", SINGLE))
 
 
 def load_stage2(models_dir: str | Path) -> Stage2Model:

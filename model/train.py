@@ -92,7 +92,8 @@ def main(data, out, stage="all", stage1_cfg=None, stage2_cfg=None, weights=None,
             cfg2 |= PAPER_SCHEDULE
         model2, r2 = train_stage2(table, desc, feats, norm, cfg2, log)
         save_stage2(model2, out, norm.to_dict(),
-                    {"train": {k: r2["cfg"][k] for k in ("r1_source", "history_noise", "epochs",
+                    {"view_offsets": [int(v) for v in r2["cfg"]["view_offsets"]],
+                     "train": {k: r2["cfg"][k] for k in ("r1_source", "history_noise", "epochs",
                                                          "lr", "batch")}})
         report["stage2"] = r2
         report["confidence"] = fit_confidence(data, out, cache_dir)

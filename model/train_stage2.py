@@ -33,6 +33,7 @@ from proteus_edge.model.data import CropTable
 from proteus_edge.model.metrics import retrieve
 from proteus_edge.model.stage2 import Stage2Model, stage2_loss
 from proteus_edge.report import progress
+from proteus_edge.views import DEFAULT_OFFSETS, place_descriptors
 
 STAGE2_DEFAULTS = {
     "epochs": 12, "batch": 16, "lr": 3e-4, "weight_decay": 1e-4, "warmup_frac": 0.1,
@@ -58,6 +59,9 @@ STAGE2_DEFAULTS = {
     # CPU default: an epoch is a random subset of this many tuples (bounded time on 2 cores);
     # None = every tuple every epoch, as the paper.
     "tuples_per_epoch": 1600,
+    # retrieval views (proteus_edge.views): the place descriptors stage 2 is trained and
+    # evaluated with, and the edge retrieves with
+    "view_offsets": DEFAULT_OFFSETS,
     # "metres": stage2.Stage2Model's unit_m = coord_norm scale / 2 (lengths enter and leave the
     # network in metres); "normalized": the plain network. bench/stage2_seeds.py, demo vessel,
     # 3 epochs, 3 seeds, test split: xhz 0.62 vs 0.87 m, closed loop 1.20 vs 1.27 m.
@@ -176,6 +180,8 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
     unit_m = norm.scale / 2.0 if cfg["lengths_in"] == "metres" else 1.0
     model = Stage2Model(feats.shape[1], cfg["dim"], cfg["heads"], cfg["tau"], cfg["ablate"],
                         unit_m=unit_m)
+    views = tuple(cfg["view_offsets"])
+    crop_desc, desc = desc, place_descriptors(desc, table.partners(views))   # retrieval
     sampler = TupleSampler(table, desc, norm, cfg)
     if not len(sampler):
         from proteus_edge.errors import UserError
@@ -239,7 +245,7 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
             v = v_true = float(err.mean())
             if cfg["select_on"] == "closed-loop":
                 from proteus_edge.model.evaluate import closed_loop_val_error
-                v = closed_loop_val_error(model, norm, table, desc, feats)
+                v = closed_loop_val_error(model, norm, table, crop_desc, feats, views)
             report["val_true_history_mean_m_by_epoch"].append(v_true)
         else:
             v = v_true = report["loss_by_epoch"][-1]

@@ -175,9 +175,11 @@ def crop_for_map(pano: np.ndarray, yaw: float) -> np.ndarray:
 
 
 def build_bundle(out: Path, panos: list[np.ndarray], positions: list[tuple[float, float]],
-                 decks: list[str], yaws=(0, 60, 120, 180, 240, 300)) -> Path:
+                 decks: list[str], yaws=(0, 60, 120, 180, 240, 300), view_offsets=None) -> Path:
     """A complete bundle: the two tiny graphs, a map of every pano's six crops computed with the
-    bundle's own stage 1 (as export does), calib.yaml, and a manifest with sha256s."""
+    bundle's own stage 1 (as export does), calib.yaml, and a manifest with sha256s. With
+    `view_offsets` (e.g. (0, 180)) the map carries view_partners and the manifest the retrieval
+    views, as export writes them."""
     import hashlib
     import onnxruntime as ort
 
@@ -198,10 +200,16 @@ def build_bundle(out: Path, panos: list[np.ndarray], positions: list[tuple[float
             deck_out.append(XHZ_DECKS.by_name(deck).index); ids.append(f"{i:06d}@yaw{yaw}")
     positions_arr = np.asarray(pos, np.float32)
     norm = CoordNorm.fit(positions_arr)
+    extra = {}
+    if view_offsets is not None:
+        from proteus_edge.views import partner_rows
+
+        frame_of = np.repeat(np.arange(len(panos)), len(yaws))
+        extra["view_partners"] = partner_rows(frame_of, np.asarray(yaw_out), view_offsets)
     np.savez(out / "map.npz", descriptors=np.asarray(descs, np.float16),
              features=np.asarray(feats, np.float16), positions=positions_arr,
              yaw=np.asarray(yaw_out, np.int16), deck=np.asarray(deck_out, np.int8),
-             source_ids=np.asarray(ids))
+             source_ids=np.asarray(ids), **extra)
     camera = CameraModel("pinhole", 320, 240, [[160.0, 0, 159.5], [0, 160.0, 119.5], [0, 0, 1]],
                          [0.0, 0.0, 0.0, 0.0], mount_yaw_deg=0.0, mount_pitch_deg=0.0)
     save_calib(out / "calib.yaml", camera)
@@ -221,5 +229,7 @@ def build_bundle(out: Path, panos: list[np.ndarray], positions: list[tuple[float
         "crop": CROP, "coord_norm": norm.to_dict(), "decks": XHZ_DECKS.to_dict(),
         "calibration": {"pano_yaw_deg": 0.0}, "files": files, "latency_budget_ms": 50,
     }
+    if view_offsets is not None:
+        manifest["retrieval"] = {"view_offsets_deg": list(view_offsets)}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     return out

@@ -1,0 +1,110 @@
+"""Retrieval over several panorama views on the edge (proteus_edge.views): two places whose
+front views are the same image (a repeating corridor) are told apart by the view behind; a
+perspective frame keeps the single crop; a bundle whose map lacks the views is refused."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from edge_testkit import build_bundle, crop_for_map, pano_image
+from proteus_edge.edge.bundle import load_bundle
+from proteus_edge.edge.localizer import Localizer
+from proteus_edge.edge.sources import Frame
+from proteus_edge.errors import UserError
+
+W, H = 512, 256
+BACK = 110       # columns at each edge of the pano: azimuths beyond ±(180 - 77)°, the view behind
+
+
+def _alias_panos() -> list[np.ndarray]:
+    """Pano 0 and pano 1 differ only behind the camera, so their yaw-0 crops are one image;
+    pano 2 is elsewhere."""
+    a, b = pano_image(300, W, H), pano_image(300, W, H)
+    other = pano_image(301, W, H)
+    b[:, :BACK], b[:, -BACK:] = other[:, :BACK], other[:, -BACK:]
+    return [a, b, pano_image(302, W, H)]
+
+
+POSITIONS = [(3.0, 25.0), (6.0, 25.0), (20.0, 25.0)]
+
+
+@pytest.fixture(scope="module")
+def bundles(tmp_path_factory):
+    root = tmp_path_factory.mktemp("views")
+    panos = _alias_panos()
+    return (build_bundle(root / "two", panos, POSITIONS, ["L2"] * 3, view_offsets=(0, 180)),
+            build_bundle(root / "one", panos, POSITIONS, ["L2"] * 3))
+
+
+def _pano(i: int, seq: int = 0) -> Frame:
+    return Frame(seq * 200_000_000, _alias_panos()[i], "pano", None, None, seq)
+
+
+def test_front_views_are_one_image_but_the_places_differ():
+    panos = _alias_panos()
+    assert np.array_equal(crop_for_map(panos[0], 0), crop_for_map(panos[1], 0))
+    assert not np.array_equal(crop_for_map(panos[0], 180), crop_for_map(panos[1], 180))
+
+
+def test_the_view_behind_tells_the_look_alikes_apart(bundles):
+    two, one = bundles
+    loc1 = Localizer(load_bundle(one, contract=True))
+    loc2 = Localizer(load_bundle(two, contract=True))
+    assert loc1.view_offsets == (0,) and loc1.places is None
+    assert loc2.view_offsets == (0, 180) and loc2.places.shape[1] == 2 * loc2.descriptors.shape[1]
+    for i in (0, 1):
+        single = loc1.localize(_pano(i))
+        # one crop: the two look-alikes' yaw-0 crops are the same image, a tie at the top
+        tied = {loc1.source_ids[r] for r in np.flatnonzero(loc1._sims >= single.similarity - 1e-4)}
+        assert tied == {"000000@yaw0", "000001@yaw0"}
+        est = loc2.localize(_pano(i))
+        assert est.reference_id == f"{i:06d}@yaw0"
+        assert (est.coarse_x, est.coarse_y) == pytest.approx(POSITIONS[i], abs=1e-4)
+        # the place similarity is the mean of the two views' cosines (1 and 1 here), and the
+        # look-alike's is pulled down by its different view behind
+        assert est.similarity == pytest.approx(1.0, abs=1e-3)
+        alias = loc2.source_ids.index(f"{1 - i:06d}@yaw0")
+        assert loc2._sims[alias] < est.similarity - 0.01
+        # the stage-1 pass ran on both views; stage 2 gets the boresight crop's feature
+        assert est.latency_ms["stage1"] > 0
+
+
+def test_place_similarity_is_the_mean_of_the_view_cosines(bundles):
+    two, _ = bundles
+    loc = Localizer(load_bundle(two, contract=True))
+    loc.localize(_pano(2))
+    q = [loc.stage1.run(["descriptor"], {"image": loc._input[n:n + 1]})[0][0] for n in (0, 1)]
+    q = [v / np.linalg.norm(v) for v in q]
+    row0 = loc.source_ids.index("000000@yaw0")
+    row180 = loc.source_ids.index("000000@yaw180")
+    want = 0.5 * (loc.descriptors[row0] @ q[0] + loc.descriptors[row180] @ q[1])
+    assert loc._sims[row0] == pytest.approx(want, abs=1e-4)
+
+
+def test_a_perspective_frame_keeps_the_single_crop(bundles):
+    two, _ = bundles
+    loc = Localizer(load_bundle(two, contract=True))
+    crop = crop_for_map(_alias_panos()[2], 0)          # a map-style crop: one view only
+    est = loc.localize(Frame(0, crop, "perspective", None, None, 0))
+    assert est.reference_id == "000002@yaw0"
+    assert est.similarity == pytest.approx(1.0, abs=1e-3)    # a plain crop cosine
+
+
+def test_a_map_without_the_views_is_refused(bundles, tmp_path):
+    import shutil
+
+    _, one = bundles
+    b = tmp_path / "noviews"
+    shutil.copytree(one, b)
+    m = json.loads((b / "manifest.json").read_text())
+    m["retrieval"] = {"view_offsets_deg": [0, 180]}
+    (b / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(UserError, match="view_partners must be") as err:
+        Localizer(load_bundle(b, contract=True))
+    assert "\n" not in str(err.value)
+    m["retrieval"] = {"view_offsets_deg": [90, 180]}
+    (b / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(UserError, match="must list degrees starting with 0"):
+        Localizer(load_bundle(b, contract=True))

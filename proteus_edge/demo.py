@@ -90,17 +90,22 @@ class Steps:
         stamp.write_text(json.dumps(key))
 
 
-# The code each cached step runs (folders of the installed package): a change to it re-runs the
-# step, so cached results do not outlive the code that made them. The thin trunk
-# (proteus_edge/: CLI, XHZ reader) is left out, so a trunk change re-runs nothing. Training
-# walks the device's tracker (edge/tracker.py: rollouts, closed-loop epoch selection), so it
-# depends on edge/ too.
-STEP_CODE = {"sim": ("sim", "calib"), "train": ("model", "edge", "calib"),
-             "eval": ("model", "edge", "calib"), "export": ("export", "model", "edge", "calib")}
+# The code each cached step runs (folders of the installed package, or a trunk module by file
+# name): a change to it re-runs the step, so cached results do not outlive the code that made
+# them. The rest of the thin trunk (proteus_edge/: CLI, XHZ reader) is left out, so a change
+# there re-runs nothing. Training walks the device's tracker (edge/tracker.py: rollouts,
+# closed-loop epoch selection), so it depends on edge/ too; views.py is the retrieval's place
+# descriptor, shared by training, eval, export and the edge.
+STEP_CODE = {"sim": ("sim", "calib"), "train": ("model", "edge", "calib", "views.py"),
+             "eval": ("model", "edge", "calib", "views.py"),
+             "export": ("export", "model", "edge", "calib", "views.py")}
 
 
 def package_dir(part: str) -> Path:
-    """The folder of `proteus_edge.<part>`, found without importing it."""
+    """The folder of `proteus_edge.<part>` (or the trunk module file `part`, e.g. views.py),
+    found without importing it."""
+    if part.endswith(".py"):
+        return Path(__file__).with_name(part)
     spec = importlib.util.find_spec(f"proteus_edge.{part}")
     if spec is None or not spec.submodule_search_locations:
         raise UserError(f"proteus_edge.{part} is not installed (run `make venv`)")
@@ -108,11 +113,13 @@ def package_dir(part: str) -> Path:
 
 
 def code_fingerprint(folders) -> str:
-    """sha256 over the Python sources under `folders` (names and bytes), 16 hex digits."""
+    """sha256 over the Python sources under `folders` (names and bytes; a file counts as
+    itself), 16 hex digits."""
     h = hashlib.sha256()
     for folder in map(Path, folders):
-        for path in sorted(folder.rglob("*.py")):
-            h.update(path.relative_to(folder).as_posix().encode() + b"\0")
+        for path in ([folder] if folder.is_file() else sorted(folder.rglob("*.py"))):
+            rel = path.name if folder.is_file() else path.relative_to(folder).as_posix()
+            h.update(rel.encode() + b"\0")
             h.update(path.read_bytes())
     return h.hexdigest()[:16]
 

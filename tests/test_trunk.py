@@ -125,6 +125,13 @@ def test_demo_steps_rerun_when_their_code_changes(tmp_path, monkeypatch):
     assert demo.code_fingerprint([src]) == before
     (src / "sub" / "b.py").write_text("y = 3\n")
     assert demo.code_fingerprint([src]) != before
+    # a trunk module named by its file counts as itself
+    one = demo.code_fingerprint([src / "a.py"])
+    (src / "a.py").write_text("x = 5\n")
+    assert demo.code_fingerprint([src / "a.py"]) != one
+    (src / "a.py").write_text("x = 1\n")
+    assert demo.package_dir("views.py").is_file()
+    assert all(demo.package_dir(p).exists() for code in demo.STEP_CODE.values() for p in code)
 
     # a step is skipped while its command and its code stay the same, and re-runs after
     monkeypatch.setattr(demo, "package_dir", lambda part: src)

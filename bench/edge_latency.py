@@ -8,6 +8,9 @@ Two passes over the same recording, side by side in one run:
      The time a decoded frame waits for the loop's next 5 Hz tick is `wait`, and
      `capture_to_output` = e2e + wait.
   2. as fast as possible (--speed max, every frame): throughput in frames/s.
+A bundle that retrieves with several panorama views (manifest `retrieval`) is measured twice,
+with its views and with `--single-view` (the boresight crop alone), and the report gives the
+ratio of their end-to-end p50.
 peak_rss_mb is the measuring process's peak RSS (it never imports torch). The lost thresholds
 are switched off so stage 2 runs on every frame once the history is full (latency, not accuracy).
 
@@ -122,7 +125,8 @@ def build_standin(out: Path, map_size: int) -> None:
 
 
 # ------------------------------------------------------------------ measuring
-def measure(bundle_path: Path, source: str, threads: int, log_dir: Path) -> dict:
+def measure(bundle_path: Path, source: str, threads: int, log_dir: Path,
+            single_view: bool = False) -> dict:
     from proteus_edge.edge.bundle import load_bundle
     from proteus_edge.edge.localizer import Localizer, LocalizerConfig
     from proteus_edge.edge.mcap_log import McapLog
@@ -137,7 +141,7 @@ def measure(bundle_path: Path, source: str, threads: int, log_dir: Path) -> dict
         # on every frame with a full history so that its cost is measured.
         localizer = Localizer(bundle, threads=threads,
                               config=LocalizerConfig(min_similarity=-2.0, lost_confidence=-1.0,
-                                                     ok_confidence=-1.0))
+                                                     ok_confidence=-1.0, single_view=single_view))
         src = open_source(source, speed=speed, min_pano_width=need)
         log = McapLog(log_dir / f"{name}.mcap")
         rt = Runtime(localizer, src, log, rate=5.0, speed=speed, bundle_id=bundle.id)
@@ -153,6 +157,7 @@ def measure(bundle_path: Path, source: str, threads: int, log_dir: Path) -> dict
         "standin_bundle": bundle.manifest.get("standin"),
         "map_size": len(localizer.source_ids), "crop": bundle.manifest["crop"],
         "threads": threads, "source": source,
+        "views": [0] if single_view or localizer.places is None else list(localizer.view_offsets),
         "e2e_p50_ms": rt_rep["e2e_p50_ms"], "e2e_p99_ms": rt_rep["e2e_p99_ms"],
         "stages": stages, "frames_real_time": rt_rep["processed"],
         "capture_to_output_p99_ms": rt_rep["stages"]["capture_to_output"]["p99_ms"],
@@ -195,6 +200,11 @@ def main(argv=None) -> int:
         source = str(rec)
     with tempfile.TemporaryDirectory() as tmp:
         result = measure(bundle, source, args.threads, Path(tmp))
+        if len(result["views"]) > 1:
+            single = measure(bundle, source, args.threads, Path(tmp), single_view=True)
+            result["single_view"] = {k: single[k] for k in (
+                "e2e_p50_ms", "e2e_p99_ms", "stages", "throughput_fps")}
+            result["views_vs_single_view_e2e_p50"] = result["e2e_p50_ms"] / single["e2e_p50_ms"]
     print(json.dumps(result, indent=2))
     if args.json:
         from proteus_edge.report import write_json

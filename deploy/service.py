@@ -16,7 +16,8 @@ from proteus_edge.deploy.retention import RetentionPolicy, enforce
 from proteus_edge.errors import UserError
 
 RUN_KEYS = {"bundle": None, "source": None, "serial": None, "mavlink": None, "rate": 5.0,
-            "speed": "1", "threads": 1, "key": None, "yaw": None, "thumbnails": 0.0}
+            "speed": "1", "threads": 1, "key": None, "yaw": None, "thumbnails": 0.0,
+            "single_view": False}
 
 
 def register(sub) -> None:
@@ -114,6 +115,7 @@ def run_service(args) -> int:
     logs = config.get("logs", {})
     ns = argparse.Namespace(**run, log=None, max_frames=None, json=args.json)
     ns.speed, ns.rate, ns.threads = str(ns.speed), float(ns.rate), int(ns.threads)
+    ns.single_view = bool(ns.single_view)
     log = None
     if logs.get("directory"):
         log = RotatingLog(Path(logs["directory"]), RetentionPolicy.from_config(logs),

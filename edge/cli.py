@@ -34,6 +34,9 @@ def register(sub) -> None:
                      help="ONNX Runtime intra-op threads (default 1)")
     run.add_argument("--yaw", type=float, default=None,
                      help="camera mount yaw in degrees for panoramas (default: the bundle's)")
+    run.add_argument("--single-view", action="store_true",
+                     help="retrieve panoramas with the boresight crop only (one stage-1 pass per "
+                          "frame instead of one per view of the bundle's retrieval; less exact)")
     run.add_argument("--max-frames", type=int, default=None,
                      help="stop after this many processed frames")
     run.add_argument("--thumbnails", type=float, default=0.0,

@@ -88,6 +88,10 @@ class LocalizerConfig:
     max_speed_mps: float = TrackerConfig.max_speed_mps
     frame_period_s: float = TrackerConfig.frame_period_s
     ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
+    # retrieve a panorama with its boresight crop alone, as a perspective camera does: one
+    # stage-1 pass per frame instead of one per view, for a board that cannot afford the views
+    # (the models were trained with them, so expect the single-crop figures or worse)
+    single_view: bool = False
 
     def tracker(self) -> TrackerConfig:
         return TrackerConfig(**{f.name: getattr(self, f.name) for f in fields(TrackerConfig)})
@@ -393,7 +397,7 @@ class Localizer:
         t0 = time.perf_counter()
         crop, azimuth = self.make_query(frame)
         views = [crop]
-        if frame.kind == "pano" and self.places is not None:
+        if frame.kind == "pano" and self.places is not None and not cfg.single_view:
             views += self._pano_views(frame.image)
         for n, view in enumerate(views):
             cv2.cvtColor(view, cv2.COLOR_BGR2RGB, dst=self._rgb)

@@ -394,7 +394,7 @@ class _progress:
 def run_from_args(args, log_writer=None) -> int:
     """`proteus-edge run`; `log_writer` replaces the --log file (the service's rotating log)."""
     from proteus_edge.edge.bundle import load_bundle
-    from proteus_edge.edge.localizer import Localizer
+    from proteus_edge.edge.localizer import Localizer, LocalizerConfig
     from proteus_edge.edge.sources import min_pano_width_for_crop, open_source, parse_speed
     from proteus_edge.report import write_json
 
@@ -409,7 +409,8 @@ def run_from_args(args, log_writer=None) -> int:
             "demo-out/bundle" else ""
         raise UserError(f"bundle {bundle_path} does not exist{hint}; pass --bundle DIR")
     bundle = load_bundle(bundle_path, key=args.key, contract=True)
-    localizer = Localizer(bundle, threads=args.threads, pano_yaw_deg=args.yaw)
+    localizer = Localizer(bundle, threads=args.threads, pano_yaw_deg=args.yaw,
+                          config=LocalizerConfig(single_view=args.single_view))
     spec = bundle.crop
     source = open_source(args.source, speed=speed,
                          min_pano_width=min_pano_width_for_crop(spec.width, spec.hfov_deg))

@@ -10,7 +10,7 @@ import pytest
 
 from edge_testkit import build_bundle, crop_for_map, pano_image
 from proteus_edge.edge.bundle import load_bundle
-from proteus_edge.edge.localizer import Localizer
+from proteus_edge.edge.localizer import Localizer, LocalizerConfig
 from proteus_edge.edge.sources import Frame
 from proteus_edge.errors import UserError
 
@@ -90,6 +90,14 @@ def test_a_perspective_frame_keeps_the_single_crop(bundles):
     est = loc.localize(Frame(0, crop, "perspective", None, None, 0))
     assert est.reference_id == "000002@yaw0"
     assert est.similarity == pytest.approx(1.0, abs=1e-3)    # a plain crop cosine
+
+
+def test_single_view_config_retrieves_with_the_boresight_crop(bundles):
+    two, _ = bundles
+    loc = Localizer(load_bundle(two, contract=True), config=LocalizerConfig(single_view=True))
+    est = loc.localize(_pano(1))
+    tied = {loc.source_ids[r] for r in np.flatnonzero(loc._sims >= est.similarity - 1e-4)}
+    assert tied == {"000000@yaw0", "000001@yaw0"}      # the look-alikes again
 
 
 def test_a_map_without_the_views_is_refused(bundles, tmp_path):

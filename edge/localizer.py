@@ -5,7 +5,8 @@ each further view offset of the manifest's `retrieval`, through the cached remap
 perspective camera: its precomputed undistort-and-reproject tables) -> stage 1 (descriptor +
 feature, one batched pass over the views) -> exact top-K cosine search (one matrix-vector product
 against the precomputed float32 map matrix: place descriptors of proteus_edge.views for a
-panorama, the crop descriptors for a perspective camera's single view) -> the tracker (edge/tracker.py: deck with hysteresis
+panorama, the crop descriptors for a perspective camera's single view) -> the tracker
+(edge/tracker.py: deck with hysteresis
 and the deck-exit rule, the best reference on the held deck, history kept honest) -> stage 2 with
 the rolling two-frame history (features, *estimated* positions, azimuths) -> confidence and
 status.

@@ -189,9 +189,8 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
             rtable = crop_table(rds, yaws=sorted({v % 360 for v in views}))
             rdesc, rfeat = survey_features(models_dir, rds, rtable, cache_dir)
             rdesc = place_descriptors(rdesc, rtable.partners(views))
-            rtable, rdesc, rfeat = rtable.subset(rtable.yaw == 0), rdesc[rtable.yaw == 0], \
-                rfeat[rtable.yaw == 0]
-            parts.append((name, rtable, rdesc, rfeat))
+            query = rtable.yaw == 0
+            parts.append((name, rtable.subset(query), rdesc[query], rfeat[query]))
         queries = {
             "q": None, "db_xy": table.xy, "db_feat": feats, "db_yaw": table.yaw,
             "db_desc": place_descriptors(desc, table.partners(views)),

@@ -33,7 +33,7 @@ from proteus_edge.edge.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUT
                                       Bundle)
 from proteus_edge.edge.tracker import DeckVote, Tracker, TrackerConfig  # noqa: F401 (re-export)
 from proteus_edge.errors import UserError
-from proteus_edge.views import SINGLE, place_descriptors, query_place
+from proteus_edge.views import SINGLE, check_offsets, place_descriptors, query_place
 
 log = logging.getLogger("proteus_edge.edge.localizer")
 
@@ -202,13 +202,11 @@ class Localizer:
         """The manifest's retrieval views; a bundle without them retrieves with one crop."""
         got = (self.bundle.manifest.get("retrieval") or {}).get("view_offsets_deg", list(SINGLE))
         try:
-            offsets = tuple(int(v) % 360 for v in got)
-        except (TypeError, ValueError):
-            offsets = ()
-        if not offsets or offsets[0] != 0:
+            return check_offsets(got)
+        except ValueError:
             raise UserError(f"bundle {self.bundle.path}: manifest retrieval.view_offsets_deg "
-                            f"{got!r} must list degrees starting with 0; re-export the bundle")
-        return offsets
+                            f"{got!r} must list degrees starting with 0, each once; re-export "
+                            f"the bundle") from None
 
     def _check_sessions(self) -> None:
         where = f"bundle {self.bundle.path}"

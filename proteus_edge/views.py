@@ -21,16 +21,20 @@ DEFAULT_OFFSETS = (0, 180)
 SINGLE = (0,)
 
 
-def parse_offsets(text: str) -> tuple[int, ...]:
-    """'0,180' -> (0, 180); the first offset must be 0 (the query's own crop)."""
+def check_offsets(values) -> tuple[int, ...]:
+    """Offsets in degrees (mod 360); the first must be 0 (the query's own crop), none twice."""
     try:
-        offsets = tuple(int(v) % 360 for v in str(text).split(",") if v.strip() != "")
-    except ValueError:
-        raise ValueError(f"view offsets {text!r}: give degrees separated by commas, e.g. 0,180") \
-            from None
+        offsets = tuple(int(v) % 360 for v in values)
+    except (TypeError, ValueError):
+        raise ValueError(f"view offsets {values!r}: give whole degrees, e.g. 0,180") from None
     if not offsets or offsets[0] != 0 or len(set(offsets)) != len(offsets):
-        raise ValueError(f"view offsets {text!r}: start with 0 (the query crop) and repeat none")
+        raise ValueError(f"view offsets {values!r}: start with 0 (the query crop) and repeat none")
     return offsets
+
+
+def parse_offsets(text: str) -> tuple[int, ...]:
+    """'0,180' -> (0, 180), checked by check_offsets."""
+    return check_offsets([v for v in str(text).split(",") if v.strip() != ""])
 
 
 def partner_rows(frame_key: np.ndarray, yaw: np.ndarray, offsets) -> np.ndarray:

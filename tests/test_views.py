@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from proteus_edge.views import parse_offsets, partner_rows, place_descriptors, query_place
+from proteus_edge.views import check_offsets, parse_offsets, partner_rows, place_descriptors, query_place
 
 
 def _unit(x):
@@ -47,6 +47,10 @@ def test_parse_offsets():
     for bad in ("", "180", "0,0", "0,x"):
         with pytest.raises(ValueError):
             parse_offsets(bad)
+    assert check_offsets([0, 540]) == (0, 180)
+    for bad in ([], [90], [0, 360], None):
+        with pytest.raises(ValueError):
+            check_offsets(bad)
 
 
 def test_survey_database_places_never_use_a_query_crop():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -67,8 +68,12 @@ def test_the_view_behind_tells_the_look_alikes_apart(bundles):
         assert est.similarity == pytest.approx(1.0, abs=1e-3)
         alias = loc2.source_ids.index(f"{1 - i:06d}@yaw0")
         assert loc2._sims[alias] < est.similarity - 0.01
-        # the stage-1 pass ran on both views; stage 2 gets the boresight crop's feature
-        assert est.latency_ms["stage1"] > 0
+        # stage 1 ran on the view behind, cut as the map's yaw-180 crop; the track (and so
+        # stage 2) keeps the boresight crop's feature
+        back = cv2.cvtColor(crop_for_map(_alias_panos()[i], 180), cv2.COLOR_BGR2RGB) / 255.0
+        assert np.allclose(loc2._input[1], back.transpose(2, 0, 1), atol=1e-6)
+        fwd = loc2.stage1.run(["feature"], {"image": loc2._input[:1]})[0][0]
+        assert np.allclose(loc2.tracker.history[-1][0], fwd, atol=1e-5)
 
 
 def test_place_similarity_is_the_mean_of_the_view_cosines(bundles):

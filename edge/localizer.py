@@ -88,6 +88,8 @@ class LocalizerConfig:
     established_frames: int = TrackerConfig.established_frames
     max_speed_mps: float = TrackerConfig.max_speed_mps
     frame_period_s: float = TrackerConfig.frame_period_s
+    doubt_frames: int = TrackerConfig.doubt_frames
+    doubt_confidence: float = TrackerConfig.doubt_confidence
     ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
     # retrieve a panorama with its boresight crop alone, as a perspective camera does: one
     # stage-1 pass per frame instead of one per view, for a board that cannot afford the views
@@ -237,6 +239,11 @@ class Localizer:
         cal = self.bundle.manifest.get("confidence")
         self.calibrated = cal if isinstance(cal, dict) and "weights" in cal and \
             {"p_init", "weights"} <= set(self._stage2_outputs) else None
+        # a frame retrieved with the boresight crop alone (a perspective camera, single_view)
+        # gets the model fitted on that retrieval, when the manifest has one
+        single = self.calibrated.get("single_view") if self.calibrated is not None else None
+        self.calibrated_single = single if isinstance(single, dict) and "weights" in single \
+            else self.calibrated
 
     def _load_map(self) -> None:
         path = self.bundle.file("map.npz")
@@ -451,11 +458,16 @@ class Localizer:
             stage2_ms = (time.perf_counter() - t_s2) * 1e3
             if np.all(np.isfinite(out)):
                 position = self.norm.denormalize(out.astype(np.float64))
-                if self.calibrated is not None:
-                    confidence = self._calibrated_confidence(ref, top_sims, position,
+                model = self.calibrated if len(views) > 1 else self.calibrated_single
+                if model is not None:
+                    confidence = self._calibrated_confidence(model, ref, top_sims, position,
                                                              sel.history)
-                # a frame that disagrees with the track is never "ok", whatever the model says
-                status = "ok" if sel.consistent and confidence >= cfg.ok_confidence else "coarse"
+                # a frame that disagrees with the track, or whose deck is in doubt, is never
+                # "ok", whatever the model says
+                status = "ok" if sel.consistent and not sel.deck_doubt and \
+                    confidence >= cfg.ok_confidence else "coarse"
+        if sel.deck_doubt:
+            confidence = min(confidence, cfg.doubt_confidence)
         t4 = time.perf_counter()
 
         # lost: the history must hold trusted estimates, so the track restarts; the frames'
@@ -475,11 +487,11 @@ class Localizer:
                         "decide": (t4 - t3) * 1e3 - (stage2_ms or 0.0),
                         "localize": (t4 - t0) * 1e3})
 
-    def _calibrated_confidence(self, ref: int, top_sims: np.ndarray, position, history) -> float:
-        """P(error <= threshold) from the logistic model of model/confidence.py, on the cues
+    def _calibrated_confidence(self, m: dict, ref: int, top_sims: np.ndarray, position,
+                               history) -> float:
+        """P(error <= threshold) from the logistic model `m` of model/confidence.py, on the cues
         it was fitted with: top-1 similarity, top-1 - top-2 margin, log distance of r1 to the
         history centroid, log distance of the estimate to p_init, max similarity weight."""
-        m = self.calibrated
         hist = np.array([h[1] for h in history], np.float64)
         p_init = self.norm.denormalize(self._stage2_extra["p_init"][0].astype(np.float64))
         w_max = float(np.max(self._stage2_extra["weights"][0]))

@@ -42,6 +42,7 @@ class RunStats:
     status: dict = field(default_factory=lambda: {"ok": 0, "coarse": 0, "lost": 0})
     latencies: dict = field(default_factory=lambda: {s: [] for s in STAGES})
     errors: dict = field(default_factory=dict)   # deck -> list of metres (ground truth known)
+    status_errors: dict = field(default_factory=dict)   # status -> list of metres, likewise
     deck_correct: int = 0
     deck_known: int = 0
 
@@ -315,7 +316,9 @@ class Runtime:
         truth = frame.ground_truth
         if truth is not None:
             deck = truth.deck or "?"
-            s.errors.setdefault(deck, []).append(math.hypot(est.x - truth.x, est.y - truth.y))
+            err = math.hypot(est.x - truth.x, est.y - truth.y)
+            s.errors.setdefault(deck, []).append(err)
+            s.status_errors.setdefault(est.status, []).append(err)
             if truth.deck is not None:
                 s.deck_known += 1
                 s.deck_correct += int(truth.deck == est.deck)
@@ -332,6 +335,10 @@ class Runtime:
         accuracy = {deck: {"frames": len(v), "mean_m": float(np.mean(v)),
                            "p90_m": float(np.percentile(v, 90))}
                     for deck, v in sorted(s.errors.items())}
+        # how far off a frame sent as "ok" (or coarse, lost) can be
+        by_status = {st: {"frames": len(v), "mean_m": float(np.mean(v)),
+                          "p90_m": float(np.percentile(v, 90)), "max_m": float(np.max(v))}
+                     for st, v in sorted(s.status_errors.items())}
         report = {
             "bundle": str(self.localizer.bundle.path), "bundle_id": self.bundle_id,
             "source": self.source.spec, "rate_hz": self.rate,
@@ -341,7 +348,7 @@ class Runtime:
             "status": s.status, "wall_s": self.wall_s,
             "throughput_fps": s.processed / self.wall_s if self.wall_s > 0 else None,
             "e2e_p50_ms": stages["e2e"]["p50_ms"], "e2e_p99_ms": stages["e2e"]["p99_ms"],
-            "stages": stages, "accuracy": accuracy,
+            "stages": stages, "accuracy": accuracy, "accuracy_by_status": by_status,
             "deck_accuracy": s.deck_correct / s.deck_known if s.deck_known else None,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         }

@@ -29,6 +29,12 @@ honest, with rules a robotics engineer can read and tune (numpy only; the edge r
 - lost: the chosen reference's cosine below `min_similarity`, or its retrieval confidence (the
   margin over the best top-K reference of another place) below `lost_confidence`, or no top-K
   reference on the held deck: no stage 2, and the track is dropped (`lost`).
+- deck in doubt: while any of the last `doubt_frames` top-1 references (this frame's
+  included) lay on another deck than the decided one, the selection says so (`deck_doubt`);
+  the caller then reports the frame as not "ok" and its confidence at most
+  `doubt_confidence`. A stairwell looks the same on every deck, and there the estimate is
+  self-consistent on the wrong deck: the confidence fitted on the survey's val walk (whose
+  deck is always right) cannot see it.
 """
 from __future__ import annotations
 
@@ -69,6 +75,12 @@ class TrackerConfig:
     established_frames: int = 5     # confirmed estimates on a deck before the rule holds it
     max_speed_mps: float = 1.5      # sustained walking speed bound, for reachability
     frame_period_s: float = 0.2     # time per frame when the caller gives none (5 Hz)
+    # The deck-doubt rule. Demo vessel, closed loop (`proteus-edge eval`): on the inspection
+    # runs it marks 13 of the 14 stage-2 frames on a wrong deck (50 m off, stated confidence
+    # 0.7 without it), and 50 % of all frames, 31 % of those within 0.5 m against 74 % of the
+    # rest; on the survey's test split 9 % of frames, 39 % within 0.5 m against 66 %.
+    doubt_frames: int = 4           # recent top-1 votes that must all name the decided deck
+    doubt_confidence: float = 0.5   # the confidence cap while the deck is in doubt
 
 
 class DeckVote:
@@ -112,6 +124,7 @@ class Selection:
     consistent: bool          # the reference agrees with the track (False: coasting or no track)
     history: list | None      # [(feature, position_m, azimuth) at t-1, t-2] or None: no stage 2
     track_reset: bool = False
+    deck_doubt: bool = False  # a recent top-1 named another deck (the deck-doubt rule)
 
 
 class Tracker:
@@ -126,6 +139,9 @@ class Tracker:
             {d: np.asarray(v, np.float64).reshape(-1, 2) for d, v in exits.items()}
         self.deck_vote = DeckVote(self.config.deck_switch_frames)
         self.history: collections.deque = collections.deque(maxlen=2)   # (feat, pos_m, az)
+        # the latest top-1 references' decks (the deck-doubt rule)
+        self.votes: collections.deque = collections.deque(
+            maxlen=max(1, self.config.doubt_frames))
         self.misses = 0             # disagreeing frames in a row
         self._forget_deck()
 
@@ -141,6 +157,7 @@ class Tracker:
 
     def hint(self, deck: int | None) -> None:
         self.deck_vote.hint(deck)
+        self.votes.clear()
         self.reset()
         self._forget_deck()
 
@@ -190,6 +207,12 @@ class Tracker:
 
     def select(self, top: np.ndarray, top_sims: np.ndarray) -> Selection:
         """`top`: map rows sorted by similarity (best first), `top_sims` their cosines."""
+        self.votes.append(self.deck_index[top[0]].item())
+        sel = self._select(top, top_sims)
+        sel.deck_doubt = any(v != sel.deck for v in self.votes)
+        return sel
+
+    def _select(self, top: np.ndarray, top_sims: np.ndarray) -> Selection:
         cfg = self.config
         vote = self.deck_index[top[0]].item()
         pred = self.predicted()

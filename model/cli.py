@@ -54,6 +54,9 @@ def register(sub) -> None:
                    help="models folder(s); the first is the main result, the others add table "
                         "rows (e.g. ablations)")
     e.add_argument("--protocol", choices=("xhz", "closed-loop", "separate-run"), default="xhz")
+    e.add_argument("--single-view", action="store_true",
+                   help="retrieve with the boresight crop alone, as `proteus-edge run "
+                        "--single-view` and perspective cameras do")
     e.add_argument("--cache", default=".cache/model")
     e.add_argument("--json", help="write the evaluation report here")
     e.set_defaults(func=_eval)
@@ -95,8 +98,10 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from proteus_edge.model.evaluate import evaluate_many
     from proteus_edge.report import write_json
+    from proteus_edge.views import SINGLE
 
-    report = evaluate_many(args.data, args.models, args.protocol, args.cache)
+    report = evaluate_many(args.data, args.models, args.protocol, args.cache,
+                           SINGLE if args.single_view else None)
     print(report["markdown"])
     write_json(args.json, report)
     return 0

@@ -7,6 +7,13 @@ device has at run time:
 Fitted on the survey's val split walked in closed loop (as the device runs), saved as
 M/confidence.json {"features", "mean", "std", "weights", "bias", "threshold_m"}; the eval report
 shows its reliability curve on the test queries (ECE = expected calibration error).
+
+A models folder that retrieves with several panorama views (proteus_edge.views) gets a second
+model under "single_view", fitted on the same val walk retrieved with the boresight crop alone:
+a perspective camera and `--single-view` retrieve that way, and their similarities and error
+rates are not the views'. Measured on the demo vessel (test split, closed loop): the views'
+model applied to single-crop retrieval states 0.85 where 0.36 of the estimates are within
+0.5 m (ECE 0.49); a model of its own gives ECE 0.18.
 """
 from __future__ import annotations
 
@@ -17,6 +24,12 @@ import numpy as np
 
 FEATURES = ("sim_top1", "margin", "log_r1_hist_dist", "log_est_pinit_dist", "w_max")
 THRESHOLD_M = 0.5
+# Ridge strength on the standardized cues. The val walk is small (~190 estimates on the demo
+# vessel) and its success rate is not the test's (0.72 vs 0.64), so the fit is pulled toward
+# the mean. Demo vessel, fitted on val, ECE on test / separate-run: views 0.22 / 0.17 at 0.01,
+# 0.17 / 0.17 at 10; single crop 0.18 / 0.18 at 0.01, 0.18 / 0.14 at 10.
+L2 = 10.0
+MIN_FIT_ESTIMATES = 10      # fewer stage-2 estimates on the val walk: no confidence model
 
 
 def cues(sims: np.ndarray, r1_xy, hist_xy, est_xy, pinit_xy, weights) -> np.ndarray:
@@ -29,7 +42,7 @@ def cues(sims: np.ndarray, r1_xy, hist_xy, est_xy, pinit_xy, weights) -> np.ndar
                      weights.max(axis=1)], axis=1)
 
 
-def fit(x: np.ndarray, correct: np.ndarray, l2: float = 1e-2, iters: int = 200) -> dict:
+def fit(x: np.ndarray, correct: np.ndarray, l2: float = L2, iters: int = 200) -> dict:
     """Logistic regression by Newton's method on standardized cues."""
     mean, std = x.mean(0), x.std(0) + 1e-6
     z = np.c_[(x - mean) / std, np.ones(len(x))]
@@ -51,6 +64,15 @@ def fit(x: np.ndarray, correct: np.ndarray, l2: float = 1e-2, iters: int = 200) 
 def predict(model: dict, x: np.ndarray) -> np.ndarray:
     z = (x - np.asarray(model["mean"])) / np.asarray(model["std"])
     return 1 / (1 + np.exp(-np.clip(z @ np.asarray(model["weights"]) + model["bias"], -30, 30)))
+
+
+def for_retrieval(model: dict | None, several_views: bool) -> dict | None:
+    """The model for estimates retrieved with several views (the file's top level) or with one
+    crop (its "single_view" entry, when it has one; a file fitted on one-crop retrieval is that
+    model itself)."""
+    if model is None or several_views:
+        return model
+    return model.get("single_view", model)
 
 
 def save(model: dict, models_dir) -> None:

@@ -26,7 +26,8 @@ import numpy as np
 import torch
 
 from proteus_edge.calib.ship import CoordNorm, deck_exits
-from proteus_edge.edge.tracker import Tracker
+from proteus_edge.edge.localizer import LocalizerConfig
+from proteus_edge.edge.tracker import Tracker, TrackerConfig
 from proteus_edge.errors import UserError
 from proteus_edge.model import confidence, metrics
 from proteus_edge.model.data import crop_table, load_survey, run_roots
@@ -35,7 +36,7 @@ from proteus_edge.model.stage1 import read_stage1_config
 from proteus_edge.model.stage2 import load_stage2, read_stage2_config, view_offsets
 from proteus_edge.model.train import survey_features
 from proteus_edge.model.train_stage2 import history_rows
-from proteus_edge.views import SINGLE, place_descriptors
+from proteus_edge.views import SINGLE, check_offsets, place_descriptors
 from proteus_edge.xhz import XHZDataset
 
 PROTOCOLS = ("xhz", "closed-loop", "separate-run")
@@ -117,6 +118,7 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
     est = db_xy[top[:, 0]].copy()
     pinit, extrap, r1_xy = est.copy(), est.copy(), est.copy()
     coarse, consistent, lost = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, bool)
+    doubt = np.zeros(n, bool)
     deck = db_deck[top[:, 0]].copy()
     hist = np.stack([est, est], 1)
     wts = np.full((n, 3), 1.0)
@@ -138,7 +140,7 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
                 top_i, sims_i = tr.with_held_deck(top_i, sims_i, best_on(i))
             sel = tr.select(top_i, sims_i)
             est[i] = pinit[i] = extrap[i] = r1_xy[i] = db_xy[sel.ref]
-            consistent[i], deck[i] = sel.consistent, sel.deck
+            consistent[i], deck[i], doubt[i] = sel.consistent, sel.deck, sel.deck_doubt
             lost[i] = tr.lost(sel, top_i, sims_i)[0]
             if sel.history is not None and not lost[i]:
                 run.append((i, tr, sel))
@@ -157,20 +159,22 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
         for i, tr in live:     # a lost frame drops the track, as on the device
             tr.update(q_feat[i], est[i], float(q_yaw[i]), keep=not lost[i])
     return {"est": est, "pinit": pinit, "extrap": extrap, "coarse": coarse, "wts": wts,
-            "hist": hist, "consistent": consistent, "r1_xy": r1_xy, "deck": deck, "lost": lost}
+            "hist": hist, "consistent": consistent, "r1_xy": r1_xy, "deck": deck, "lost": lost,
+            "doubt": doubt}
 
 
 def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
-             split: str = "test") -> dict:
+             split: str = "test", views=None) -> dict:
     """One models folder under one protocol. `split` (xhz/closed-loop): the survey split whose
-    yaw-0 crops are the queries ("val" is used to fit the confidence)."""
+    yaw-0 crops are the queries ("val" is used to fit the confidence). `views`: the retrieval
+    views (None: the models folder's; SINGLE: the boresight crop alone, as `--single-view`)."""
     if protocol not in PROTOCOLS:
         raise UserError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     ds = load_survey(data)
     table = crop_table(ds)
     desc, feats = survey_features(models_dir, ds, table, cache_dir)
     runner = Stage2Runner(models_dir)
-    views = view_offsets(runner.cfg)
+    views = view_offsets(runner.cfg) if views is None else check_offsets(views)
     s1 = read_stage1_config(models_dir)
     out = {"protocol": protocol, "models": str(models_dir), "backbone": s1["backbone"],
            "aggregator": s1["aggregator"], "mode": s1["mode"], "ablate": runner.cfg.get("ablate"),
@@ -208,16 +212,28 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
     out |= summary
     x = confidence.cues(per["sims"], per["r1_xy"], per["hist"], per["est"], per["pinit"],
                         per["wts"])
-    conf_model = confidence.load(models_dir)
+    conf_model = confidence.for_retrieval(confidence.load(models_dir), len(views) > 1)
     if conf_model is not None:
+        # as the device states it: capped where the tracker's deck is in doubt
         conf = confidence.predict(conf_model, x)
+        conf = np.where(per["doubt"], np.minimum(conf, TrackerConfig.doubt_confidence), conf)
         ok2 = per["err"]["stage2"] <= conf_model["threshold_m"]
         out["confidence"] = {"threshold_m": conf_model["threshold_m"],
                              "mean_confidence": float(conf.mean()),
                              "observed_rate": float(ok2.mean()),
                              "reliability": metrics.reliability(conf, ok2)}
+        if protocol != "xhz":
+            # the frames the device would send with status "ok" (edge/localizer.py's rule):
+            # stage 2 on an agreeing track, the deck not in doubt, confidence high enough
+            ok = per["consistent"] & ~per["coarse"] & ~per["lost"] & ~per["doubt"] & \
+                (conf >= LocalizerConfig.ok_confidence)
+            err = per["err"]["stage2"][ok]
+            out["status_ok"] = {"n": int(ok.sum()), "share": float(ok.mean()),
+                                "mean_m": float(err.mean()) if len(err) else None,
+                                "p90_m": float(np.quantile(err, 0.9)) if len(err) else None,
+                                "max_m": float(err.max()) if len(err) else None}
     out["_per_query"] = {k: per[k] for k in ("deck", "seq", "order", "err", "sims", "hit1",
-                                             "coarse")} | {"cues": x}
+                                             "coarse", "doubt")} | {"cues": x}
     return out
 
 
@@ -299,15 +315,16 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
         hist[ok] = pr[:, 1:]
         extrap[ok] = 2 * table.xy[h1[ok]] - table.xy[h2[ok]]
         coarse, consistent, r1_xy = ~ok, ok, stage1_xy
+        doubt = np.zeros(len(q), bool)      # no tracker: no deck-doubt rule
     else:
         deck_best = metrics.best_per_group(Q["q_desc"], Q["db_desc"], Q["db_deck"])
         walk = lambda system: closed_loop(system, q_feat, q_yaw, seq, order, top, sims, db_xy,
                                           Q["db_deck"], db_feat, db_yaw, tracker_config,
                                           Q.get("exits"), deck_best)
         cl = walk(runner)
-        est, pinit, extrap, coarse, wts, hist, consistent, r1_xy = (
+        est, pinit, extrap, coarse, wts, hist, consistent, r1_xy, doubt = (
             cl[k] for k in ("est", "pinit", "extrap", "coarse", "wts", "hist", "consistent",
-                            "r1_xy"))
+                            "r1_xy", "doubt"))
     estimates = {"stage1": stage1_xy, "stage2": est, "extrap": extrap, "pinit": pinit}
     if protocol != "xhz" and own_track_baselines:
         for name, system in (("own_extrap", extrapolation_output),
@@ -320,17 +337,20 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
     if protocol != "xhz":
         summary["deck_right"] = round(100.0 * float((cl["deck"] == q_deck).mean()), 2)
         summary["n_lost"] = int(cl["lost"].sum())
+        summary["n_deck_doubt"] = int(cl["doubt"].sum())
         summary["over_time"] = {k: metrics.quarter_errors(order, seq, errs[k]) for k in errs}
     per = {"deck": q_deck, "seq": seq, "order": order, "err": errs, "sims": sims, "hit1": hit1,
            "coarse": coarse, "r1_xy": r1_xy, "hist": hist, "est": est, "pinit": pinit,
-           "wts": wts}
+           "wts": wts, "doubt": doubt, "consistent": consistent,
+           "lost": cl["lost"] if protocol != "xhz" else np.zeros(len(q_xy), bool)}
     return summary, per
 
 
-def evaluate_many(data, models_dirs: list, protocol: str, cache_dir=DEFAULT_CACHE) -> dict:
+def evaluate_many(data, models_dirs: list, protocol: str, cache_dir=DEFAULT_CACHE,
+                  views=None) -> dict:
     """The first models folder is the main result; the others (e.g. ablations, other
-    backbones) add rows to the paper-layout tables."""
-    reports = [evaluate(data, m, protocol, cache_dir) for m in models_dirs]
+    backbones) add rows to the paper-layout tables. `views` as for `evaluate`."""
+    reports = [evaluate(data, m, protocol, cache_dir, views=views) for m in models_dirs]
     main = {k: v for k, v in reports[0].items() if k != "_per_query"}
     rows = [(r["backbone"] + (f"/{r['aggregator']}" if r["aggregator"] != "gem" else ""),
              r["mode"], r["decks"]) for r in reports if not r["ablate"]]
@@ -348,6 +368,11 @@ def evaluate_many(data, models_dirs: list, protocol: str, cache_dir=DEFAULT_CACH
         md += [f"| {b['lo']:.1f}–{b['hi']:.1f} | {b['n']} | {b['confidence']:.2f} | "
                f"{b['accuracy']:.2f} |" for b in main["confidence"]["reliability"]["bins"]]
         md += ["", f"ECE {main['confidence']['reliability']['ece']:.3f}", ""]
+    if main.get("status_ok", {}).get("n"):
+        ok = main["status_ok"]
+        md += [f"Frames the device would send as \"ok\": {ok['n']} ({100 * ok['share']:.1f} %), "
+               f"stage-2 error mean {ok['mean_m']:.2f} m, p90 {ok['p90_m']:.2f} m, "
+               f"max {ok['max_m']:.2f} m", ""]
     main["markdown"] = "\n".join(md)
     if len(reports) > 1:
         main["others"] = [{k: v for k, v in r.items() if k not in ("_per_query",)}

@@ -38,19 +38,33 @@ def survey_features(models_dir, ds, table, cache_dir):
 
 
 def fit_confidence(data, models_dir, cache_dir) -> dict:
-    """Fit M/confidence.json on the val split walked in closed loop (as the device runs)."""
+    """Fit M/confidence.json on the val split walked in closed loop (as the device runs): with
+    M's retrieval views, and, where those are several, again with the boresight crop alone
+    (the "single_view" entry: perspective cameras and --single-view)."""
     from proteus_edge.model import confidence
     from proteus_edge.model.evaluate import evaluate
+    from proteus_edge.model.stage2 import read_stage2_config, view_offsets
+    from proteus_edge.views import SINGLE
 
-    r = evaluate(data, models_dir, "closed-loop", cache_dir, split="val")
-    pq = r["_per_query"]
-    keep = ~pq["coarse"]
-    correct = pq["err"]["stage2"][keep] <= confidence.THRESHOLD_M
-    if keep.sum() < 10 or correct.all() or not correct.any():
-        return {"fitted": False, "why": "too few val estimates or only one outcome"}
-    model = confidence.fit(pq["cues"][keep], correct)
+    def fit_on(views):
+        pq = evaluate(data, models_dir, "closed-loop", cache_dir, split="val",
+                      views=views)["_per_query"]
+        keep = ~pq["coarse"]
+        correct = pq["err"]["stage2"][keep] <= confidence.THRESHOLD_M
+        if keep.sum() < confidence.MIN_FIT_ESTIMATES or correct.all() or not correct.any():
+            return None, {"fitted": False, "why": "too few val estimates or only one outcome"}
+        return confidence.fit(pq["cues"][keep], correct), \
+            {"fitted": True, "n": int(keep.sum()), "val_rate": float(correct.mean())}
+
+    model, report = fit_on(None)
+    if model is None:
+        return report
+    if tuple(view_offsets(read_stage2_config(models_dir))) != SINGLE:
+        single, report["single_view"] = fit_on(SINGLE)
+        if single is not None:
+            model["single_view"] = single
     confidence.save(model, models_dir)
-    return {"fitted": True, "n": int(keep.sum()), "val_rate": float(correct.mean())}
+    return report
 
 
 def main(data, out, stage="all", stage1_cfg=None, stage2_cfg=None, weights=None,

@@ -175,6 +175,13 @@ def write_report(out: Path, vessel: Path, times: dict, skipped: list, wall_s: fl
         lines += ["", f"Deck decided correctly on {100 * (run.get('deck_accuracy') or 0):.1f} % "
                       f"of frames; status counts {run.get('status')}; "
                       f"{run.get('dropped_stale')} stale frames dropped.", ""]
+        by_status = run.get("accuracy_by_status") or {}
+        if by_status:
+            lines += ["| status | frames | mean error | p90 error | max error |",
+                      "|---|---|---|---|---|"]
+            lines += [f"| {st} | {a['frames']} | {a['mean_m']:.3f} | {a['p90_m']:.3f} | "
+                      f"{a['max_m']:.3f} |" for st, a in by_status.items()]
+            lines += [""]
         lines += ["## Latency (one thread, int8)", "", "| stage | p50 ms | p99 ms |", "|---|---|---|"]
         for k, v in (run.get("stages") or {}).items():
             if v.get("p50_ms") is not None:

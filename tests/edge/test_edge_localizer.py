@@ -86,6 +86,20 @@ def test_one_odd_frame_does_not_flip_the_deck(bundle_dir):
     assert out[7].reference_id == "000008@yaw0"
 
 
+def test_a_deck_in_doubt_is_never_ok_and_caps_the_confidence(bundle_dir):
+    loc = Localizer(load_bundle(bundle_dir, contract=True),
+                    config=LocalizerConfig(top_k=40, doubt_frames=5, doubt_confidence=0.4))
+    seq = [0, 1, 2, 8, 3, 4, 5, 6, 7]       # one frame whose top-1 is on L3
+    out = [loc.localize(_frame(i, s)) for s, i in enumerate(seq)]
+    assert [e.deck for e in out] == ["L2"] * 9
+    # the L3 frame is lost (another place clearly better), the track restarts, and stage 2
+    # runs again while that vote is among the last 5: not ok, confidence capped
+    assert [e.status for e in out] == ["coarse", "coarse", "ok", "lost", "coarse", "coarse",
+                                       "coarse", "coarse", "ok"]
+    assert out[6].stage2_ran and out[7].stage2_ran
+    assert all(e.confidence <= 0.4 for e in out[3:8]) and out[8].confidence > 0.5
+
+
 def test_deck_vote_hysteresis():
     vote = DeckVote(3)
     assert [vote.update(d)[0] for d in [1, 1, 2, 1, 2, 2, 2, 1]] == [1, 1, 1, 1, 1, 1, 2, 2]

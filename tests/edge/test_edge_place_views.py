@@ -121,3 +121,41 @@ def test_a_map_without_the_views_is_refused(bundles, tmp_path):
     (b / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(UserError, match="must list degrees starting with 0"):
         Localizer(load_bundle(b, contract=True))
+
+
+def _confidence(bias: float) -> dict:
+    return {"features": ["sim_top1", "margin", "log_r1_hist_dist", "log_est_pinit_dist",
+                         "w_max"], "mean": [0.0] * 5, "std": [1.0] * 5,
+            "weights": [0.0] * 5, "bias": bias, "threshold_m": 0.5}
+
+
+def test_single_crop_retrieval_gets_its_own_calibrated_confidence(bundles, tmp_path):
+    """The views' confidence model is fitted on place similarities; a frame retrieved with the
+    boresight crop alone (single_view, a perspective camera) uses the manifest's single-view
+    model, or the views' model when the manifest has none."""
+    import shutil
+
+    two, _ = bundles
+    b = tmp_path / "conf"
+    shutil.copytree(two, b)
+    m = json.loads((b / "manifest.json").read_text())
+    m["confidence"] = _confidence(3.0) | {"single_view": _confidence(-3.0)}
+    (b / "manifest.json").write_text(json.dumps(m))
+    views_p, single_p = 1 / (1 + np.exp(-3.0)), 1 / (1 + np.exp(3.0))
+
+    def third(config=None, kind="pano"):
+        loc = Localizer(load_bundle(b, contract=True), config=config)
+        image = _alias_panos()[2] if kind == "pano" else crop_for_map(_alias_panos()[2], 0)
+        out = [loc.localize(Frame(s * 200_000_000, image, kind, None, None, s)) for s in range(3)]
+        assert out[2].stage2_ran
+        return out[2]
+
+    est = third()
+    assert est.confidence == pytest.approx(views_p, abs=1e-6) and est.status == "ok"
+    est = third(LocalizerConfig(single_view=True))
+    assert est.confidence == pytest.approx(single_p, abs=1e-6) and est.status == "coarse"
+    est = third(kind="perspective")
+    assert est.confidence == pytest.approx(single_p, abs=1e-6)
+    m["confidence"] = _confidence(3.0)
+    (b / "manifest.json").write_text(json.dumps(m))
+    assert third(LocalizerConfig(single_view=True)).confidence == pytest.approx(views_p, abs=1e-6)

@@ -57,6 +57,9 @@ def test_replay_into_the_log_and_the_report(scene, tmp_path, mcap_check):
     assert r["wall_s"] < 1.0                          # not paced (real time would take 1.1 s)
     assert r["status"] == {"ok": N - 3, "coarse": 2, "lost": 0}
     assert r["accuracy"]["L2"]["frames"] == N - 1 and r["deck_accuracy"] == 1.0
+    by_status = r["accuracy_by_status"]
+    assert {k: v["frames"] for k, v in by_status.items()} == {"ok": N - 3, "coarse": 2}
+    assert by_status["ok"]["max_m"] >= by_status["ok"]["p90_m"] >= 0
     assert set(r["stages"]) >= {"decode", "crop", "stage1", "retrieval", "stage2", "e2e"}
     assert r["e2e_p99_ms"] >= r["e2e_p50_ms"] > 0
     msgs = _messages(log)

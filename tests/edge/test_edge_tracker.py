@@ -212,3 +212,16 @@ def test_an_estimate_out_of_walking_reach_is_no_confirmation():
     assert tr.select(np.array([6]), np.array([0.9])).consistent
     tr.update(FEAT, POS[15], 0.0, dt_s=10.0)
     assert tr.confirmed == n + 1 and np.allclose(tr.last_confirmed, POS[15])
+
+
+def test_deck_in_doubt_while_a_recent_top1_names_another_deck():
+    tr = Tracker(POS, DECK, TrackerConfig(gate_m=3.0, deck_switch_frames=4, doubt_frames=3))
+    assert [step(tr, [i]).deck_doubt for i in (0, 1, 2)] == [False, False, False]
+    # a stairwell: the top-1 alternates between the deck and its look-alike (rows 20+ on deck 2)
+    sels = [step(tr, top) for top in ([23, 3], [4], [5], [6], [27, 7], [8])]
+    assert [s.deck for s in sels] == [1] * 6                    # the deck does not flip ...
+    # ... but it is in doubt for as long as the look-alike's vote is among the last 3
+    assert [s.deck_doubt for s in sels] == [True, True, True, False, True, True]
+    assert sels[3].consistent and sels[3].history is not None
+    tr.hint(1)                                                   # the controller says the deck
+    assert not step(tr, [9]).deck_doubt

@@ -54,6 +54,46 @@ def test_models_folder_contract(trained):
     assert n.min() >= -1 - 1e-9 and n.max() <= 1 + 1e-9
 
 
+def test_confidence_is_fitted_for_the_views_and_for_the_crop_alone(trained, tmp_path,
+                                                                   monkeypatch):
+    """The tiny val walk has 6 stage-2 estimates, so the fit's minimum and threshold are
+    moved (to 4 and their median error) to give it both outcomes."""
+    import shutil
+
+    from proteus_edge.model import confidence
+    from proteus_edge.model.evaluate import evaluate
+    from proteus_edge.model.train import fit_confidence
+
+    data, M, cache, _ = trained
+    M2 = shutil.copytree(M, tmp_path / "M")
+    pq = evaluate(data, M2, "closed-loop", cache, split="val")["_per_query"]
+    estimated = pq["err"]["stage2"][~pq["coarse"]]
+    monkeypatch.setattr(confidence, "THRESHOLD_M", float(np.median(estimated)))
+    monkeypatch.setattr(confidence, "MIN_FIT_ESTIMATES", 4)
+    report = fit_confidence(data, M2, cache)
+    assert report["fitted"] and report["single_view"]["fitted"], report
+    conf = confidence.load(M2)
+    single = conf["single_view"]
+    assert single["features"] == conf["features"] and single["weights"] != conf["weights"]
+    assert confidence.for_retrieval(conf, several_views=True) is conf
+    assert confidence.for_retrieval(conf, several_views=False) is single
+    # eval with the crop alone reports that model's reliability
+    r = evaluate(data, M2, "closed-loop", cache, views=(0,))
+    cues, doubt = r["_per_query"]["cues"], r["_per_query"]["doubt"]
+    stated = lambda m: np.where(doubt, np.minimum(confidence.predict(m, cues), 0.5),
+                                confidence.predict(m, cues)).mean()
+    assert r["view_offsets"] == [0]
+    assert r["confidence"]["mean_confidence"] == pytest.approx(stated(single))
+    assert r["confidence"]["mean_confidence"] != pytest.approx(stated(conf))
+    path = tmp_path / "single.json"
+    assert cli(["eval", "--data", str(data), "--models", str(M2), "--protocol", "closed-loop",
+                "--single-view", "--cache", str(cache), "--json", str(path)]) == 0
+    cli_report = json.loads(path.read_text())
+    assert cli_report["view_offsets"] == [0]
+    assert cli_report["confidence"]["mean_confidence"] == \
+        pytest.approx(r["confidence"]["mean_confidence"])
+
+
 @pytest.mark.parametrize("protocol", ["xhz", "closed-loop", "separate-run"])
 def test_eval_protocols(trained, protocol):
     data, M, cache, out = trained

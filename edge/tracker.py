@@ -76,9 +76,10 @@ class TrackerConfig:
     max_speed_mps: float = 1.5      # sustained walking speed bound, for reachability
     frame_period_s: float = 0.2     # time per frame when the caller gives none (5 Hz)
     # The deck-doubt rule. Demo vessel, closed loop (`proteus-edge eval`): on the inspection
-    # runs it marks 13 of the 14 stage-2 frames on a wrong deck (50 m off, stated confidence
-    # 0.7 without it), and 50 % of all frames, 31 % of those within 0.5 m against 74 % of the
-    # rest; on the survey's test split 9 % of frames, 39 % within 0.5 m against 66 %.
+    # runs it marks 13 of the 14 frames on a wrong deck (50 m off, stated confidence 0.76
+    # without it) and half the stage-2 frames, 31 % of those within 0.5 m against 74 % of the
+    # rest; the frames sent as "ok" go from 133 (mean error 4.72 m) to 98 (0.23 m). On the
+    # survey's test split it marks 9 % of the stage-2 frames, 39 % within 0.5 m against 66 %.
     doubt_frames: int = 4           # recent top-1 votes that must all name the decided deck
     doubt_confidence: float = 0.5   # the confidence cap while the deck is in doubt
 

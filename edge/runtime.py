@@ -474,6 +474,9 @@ def run_from_args(args, log_writer=None) -> int:
     write_json(args.json, report)
     acc = " ".join(f"{d}: mean {a['mean_m']:.2f} m p90 {a['p90_m']:.2f} m"
                    for d, a in report["accuracy"].items())
+    ok = report["accuracy_by_status"].get("ok")
+    if ok:
+        acc += f"; sent as ok: mean {ok['mean_m']:.2f} m max {ok['max_m']:.2f} m"
     print(f"processed {report['processed']} frames in {report['wall_s']:.1f} s "
           f"(dropped {report['dropped_stale']} stale, {report['source_stats']['decode_failures']} "
           f"undecodable, {report['failed']} failed); status {report['status']}; "

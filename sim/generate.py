@@ -240,7 +240,13 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
     else:
         import multiprocessing as mp
 
-        with mp.get_context("fork").Pool(workers, initializer=_pool_init, initargs=init_args) as pool:
+        # forkserver, not fork: a forked worker inherits every lock as it was but only the
+        # forking thread, so a lock another thread held (torch's or ONNX Runtime's pools, as in
+        # the test suite) stays held and the worker hangs for good (seen once in CI). The
+        # workers start from a clean server process, which imports the caller's main module
+        # again: a script that calls this needs the `if __name__ == "__main__":` guard.
+        with mp.get_context("forkserver").Pool(workers, initializer=_pool_init,
+                                               initargs=init_args) as pool:
             consume(bar(pool.imap(_render_task, tasks, chunksize=1)))
     for w in writers_x.values():
         w.close()

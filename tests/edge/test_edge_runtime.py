@@ -60,6 +60,7 @@ def test_replay_into_the_log_and_the_report(scene, tmp_path, mcap_check):
     by_status = r["accuracy_by_status"]
     assert {k: v["frames"] for k, v in by_status.items()} == {"ok": N - 3, "coarse": 2}
     assert by_status["ok"]["max_m"] >= by_status["ok"]["p90_m"] >= 0
+    assert f"sent as ok: mean {by_status['ok']['mean_m']:.2f} m" in result.stdout
     assert set(r["stages"]) >= {"decode", "crop", "stage1", "retrieval", "stage2", "e2e"}
     assert r["e2e_p99_ms"] >= r["e2e_p50_ms"] > 0
     msgs = _messages(log)

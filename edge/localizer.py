@@ -70,6 +70,19 @@ def limit_blas_threads(n: int) -> bool:
     return done
 
 
+def sent_as_ok(consistent, deck_doubt, confidence, ok_confidence: float):
+    """The "ok" status of a frame whose stage 2 ran: the track agrees with the reference, the
+    deck is not in doubt (edge/tracker.py), whatever the model says otherwise, and the
+    confidence reaches `ok_confidence`. Scalars or arrays (`proteus-edge eval` uses it too)."""
+    return np.logical_and(np.logical_and(consistent, np.logical_not(deck_doubt)),
+                          np.asarray(confidence) >= ok_confidence)
+
+
+def stated_confidence(confidence, deck_doubt, cap: float):
+    """The confidence as sent: at most `cap` while the deck is in doubt. Scalars or arrays."""
+    return np.where(deck_doubt, np.minimum(confidence, cap), confidence)
+
+
 @dataclass
 class LocalizerConfig:
     top_k: int = 5
@@ -134,8 +147,6 @@ class Localizer:
         self.pano_yaw_deg = float(pano_yaw_deg if pano_yaw_deg is not None
                                   else calibration.get("panorama_mount_yaw_deg",
                                                        calibration.get("pano_yaw_deg", 0.0)))
-        self.pano_spec = CropSpec(self.pano_yaw_deg, self.spec0.pitch_deg, self.spec0.hfov_deg,
-                                  self.spec0.width, self.spec0.height)
         self.view_offsets = self._load_view_offsets()
         # the panorama's crops: the boresight first (its feature goes to stage 2), then the views
         self.pano_specs = [CropSpec((self.pano_yaw_deg + off) % 360.0, self.spec0.pitch_deg,
@@ -350,10 +361,7 @@ class Localizer:
 
         image = frame.image
         if frame.kind == "pano":
-            h, w = image.shape[:2]
-            map1, map2 = crop_maps(self.pano_spec, w, h)      # cached per pano size
-            cv2.remap(image, map1, map2, interpolation=cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_WRAP, dst=self._crop)
+            self._cut_pano(image, self.pano_specs[0], self._crop)
             azimuth = self.pano_yaw_deg if frame.azimuth_deg is None else frame.azimuth_deg
             return self._crop, azimuth
         size = (image.shape[1], image.shape[0])
@@ -377,15 +385,20 @@ class Localizer:
         azimuth = cam_crop.spec.yaw_deg if frame.azimuth_deg is None else frame.azimuth_deg
         return self._crop, azimuth
 
-    def _pano_views(self, image) -> list[np.ndarray]:
-        """The panorama's crops at the further view offsets (into reused buffers)."""
+    @staticmethod
+    def _cut_pano(image, spec: CropSpec, dst: np.ndarray) -> None:
+        """One crop of a panorama into `dst`, through the remap tables cached per pano size."""
         import cv2
 
         h, w = image.shape[:2]
+        map1, map2 = crop_maps(spec, w, h)
+        cv2.remap(image, map1, map2, interpolation=cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_WRAP, dst=dst)
+
+    def _pano_views(self, image) -> list[np.ndarray]:
+        """The panorama's crops at the further view offsets (into reused buffers)."""
         for spec, dst in zip(self.pano_specs[1:], self._view_crops):
-            map1, map2 = crop_maps(spec, w, h)
-            cv2.remap(image, map1, map2, interpolation=cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_WRAP, dst=dst)
+            self._cut_pano(image, spec, dst)
         return self._view_crops
 
     def _run_stage2(self) -> np.ndarray:
@@ -462,12 +475,9 @@ class Localizer:
                 if model is not None:
                     confidence = self._calibrated_confidence(model, ref, top_sims, position,
                                                              sel.history)
-                # a frame that disagrees with the track, or whose deck is in doubt, is never
-                # "ok", whatever the model says
-                status = "ok" if sel.consistent and not sel.deck_doubt and \
-                    confidence >= cfg.ok_confidence else "coarse"
-        if sel.deck_doubt:
-            confidence = min(confidence, cfg.doubt_confidence)
+                status = "ok" if sent_as_ok(sel.consistent, sel.deck_doubt, confidence,
+                                            cfg.ok_confidence) else "coarse"
+        confidence = float(stated_confidence(confidence, sel.deck_doubt, cfg.doubt_confidence))
         t4 = time.perf_counter()
 
         # lost: the history must hold trusted estimates, so the track restarts; the frames'

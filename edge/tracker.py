@@ -75,10 +75,11 @@ class TrackerConfig:
     established_frames: int = 5     # confirmed estimates on a deck before the rule holds it
     max_speed_mps: float = 1.5      # sustained walking speed bound, for reachability
     frame_period_s: float = 0.2     # time per frame when the caller gives none (5 Hz)
-    # The deck-doubt rule. Demo vessel, closed loop (`proteus-edge eval`): on the inspection
-    # runs it marks 13 of the 14 frames on a wrong deck (50 m off, stated confidence 0.76
-    # without it) and half the stage-2 frames, 31 % of those within 0.5 m against 74 % of the
-    # rest; the frames sent as "ok" go from 133 (mean error 4.72 m) to 98 (0.23 m). On the
+    # The deck-doubt rule. Demo vessel, `proteus-edge eval`'s closed-loop walks with the rule on
+    # and off (a scratch comparison; the reports' `status_ok` gives the "on" side): on the
+    # inspection runs it marks 13 of the 14 frames on a wrong deck (50 m off, stated
+    # confidence 0.76 without it) and half the stage-2 frames, 31 % of those within 0.5 m
+    # against 74 % of the rest; the frames sent as "ok" go from 133 (mean error 4.72 m) to 98 (0.23 m). On the
     # survey's test split it marks 9 % of the stage-2 frames, 39 % within 0.5 m against 66 %.
     doubt_frames: int = 4           # recent top-1 votes that must all name the decided deck
     doubt_confidence: float = 0.5   # the confidence cap while the deck is in doubt
@@ -208,14 +209,15 @@ class Tracker:
 
     def select(self, top: np.ndarray, top_sims: np.ndarray) -> Selection:
         """`top`: map rows sorted by similarity (best first), `top_sims` their cosines."""
-        self.votes.append(self.deck_index[top[0]].item())
-        sel = self._select(top, top_sims)
+        vote = self.deck_index[top[0]].item()
+        self.votes.append(vote)
+        sel = self._select(top, top_sims, vote)
         sel.deck_doubt = any(v != sel.deck for v in self.votes)
         return sel
 
-    def _select(self, top: np.ndarray, top_sims: np.ndarray) -> Selection:
+    def _select(self, top: np.ndarray, top_sims: np.ndarray, vote) -> Selection:
+        """`vote`: the top-1's deck, which the rules below may overrule."""
         cfg = self.config
-        vote = self.deck_index[top[0]].item()
         pred = self.predicted()
         held = self.deck_vote.current
         best = float(top_sims[0])

@@ -26,8 +26,9 @@ FEATURES = ("sim_top1", "margin", "log_r1_hist_dist", "log_est_pinit_dist", "w_m
 THRESHOLD_M = 0.5
 # Ridge strength on the standardized cues. The val walk is small (~190 estimates on the demo
 # vessel) and its success rate is not the test's (0.72 vs 0.64), so the fit is pulled toward
-# the mean. Demo vessel, fitted on val, ECE on test / separate-run: views 0.22 / 0.17 at 0.01,
-# 0.17 / 0.17 at 10; single crop 0.18 / 0.18 at 0.01, 0.18 / 0.14 at 10.
+# the mean. Demo vessel, scratch fits on the eval's val walk, ECE on test / separate-run:
+# views 0.22 / 0.17 at 0.01, 0.17 / 0.17 at 10; single crop 0.18 / 0.18 at 0.01, 0.18 / 0.14
+# at 10.
 L2 = 10.0
 MIN_FIT_ESTIMATES = 10      # fewer stage-2 estimates on the val walk: no confidence model
 

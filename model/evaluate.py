@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from proteus_edge.calib.ship import CoordNorm, deck_exits
-from proteus_edge.edge.localizer import LocalizerConfig
+from proteus_edge.edge.localizer import LocalizerConfig, sent_as_ok, stated_confidence
 from proteus_edge.edge.tracker import Tracker, TrackerConfig
 from proteus_edge.errors import UserError
 from proteus_edge.model import confidence, metrics
@@ -214,19 +214,19 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
                         per["wts"])
     conf_model = confidence.for_retrieval(confidence.load(models_dir), len(views) > 1)
     if conf_model is not None:
+        model_conf = confidence.predict(conf_model, x)
         # as the device states it: capped where the tracker's deck is in doubt
-        conf = confidence.predict(conf_model, x)
-        conf = np.where(per["doubt"], np.minimum(conf, TrackerConfig.doubt_confidence), conf)
+        conf = stated_confidence(model_conf, per["doubt"], TrackerConfig.doubt_confidence)
         ok2 = per["err"]["stage2"] <= conf_model["threshold_m"]
         out["confidence"] = {"threshold_m": conf_model["threshold_m"],
                              "mean_confidence": float(conf.mean()),
                              "observed_rate": float(ok2.mean()),
                              "reliability": metrics.reliability(conf, ok2)}
         if protocol != "xhz":
-            # the frames the device would send with status "ok" (edge/localizer.py's rule):
-            # stage 2 on an agreeing track, the deck not in doubt, confidence high enough
-            ok = per["consistent"] & ~per["coarse"] & ~per["lost"] & ~per["doubt"] & \
-                (conf >= LocalizerConfig.ok_confidence)
+            # the frames the device would send with status "ok": stage 2 ran (not coarse, not
+            # lost) and edge/localizer.py's rule
+            ok = ~per["coarse"] & ~per["lost"] & sent_as_ok(
+                per["consistent"], per["doubt"], model_conf, LocalizerConfig.ok_confidence)
             err = per["err"]["stage2"][ok]
             out["status_ok"] = {"n": int(ok.sum()), "share": float(ok.mean()),
                                 "mean_m": float(err.mean()) if len(err) else None,
@@ -315,16 +315,16 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
         hist[ok] = pr[:, 1:]
         extrap[ok] = 2 * table.xy[h1[ok]] - table.xy[h2[ok]]
         coarse, consistent, r1_xy = ~ok, ok, stage1_xy
-        doubt = np.zeros(len(q), bool)      # no tracker: no deck-doubt rule
+        doubt, lost = np.zeros(len(q), bool), np.zeros(len(q), bool)    # no tracker
     else:
         deck_best = metrics.best_per_group(Q["q_desc"], Q["db_desc"], Q["db_deck"])
         walk = lambda system: closed_loop(system, q_feat, q_yaw, seq, order, top, sims, db_xy,
                                           Q["db_deck"], db_feat, db_yaw, tracker_config,
                                           Q.get("exits"), deck_best)
         cl = walk(runner)
-        est, pinit, extrap, coarse, wts, hist, consistent, r1_xy, doubt = (
+        est, pinit, extrap, coarse, wts, hist, consistent, r1_xy, doubt, lost = (
             cl[k] for k in ("est", "pinit", "extrap", "coarse", "wts", "hist", "consistent",
-                            "r1_xy", "doubt"))
+                            "r1_xy", "doubt", "lost"))
     estimates = {"stage1": stage1_xy, "stage2": est, "extrap": extrap, "pinit": pinit}
     if protocol != "xhz" and own_track_baselines:
         for name, system in (("own_extrap", extrapolation_output),
@@ -341,8 +341,7 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
         summary["over_time"] = {k: metrics.quarter_errors(order, seq, errs[k]) for k in errs}
     per = {"deck": q_deck, "seq": seq, "order": order, "err": errs, "sims": sims, "hit1": hit1,
            "coarse": coarse, "r1_xy": r1_xy, "hist": hist, "est": est, "pinit": pinit,
-           "wts": wts, "doubt": doubt, "consistent": consistent,
-           "lost": cl["lost"] if protocol != "xhz" else np.zeros(len(q_xy), bool)}
+           "wts": wts, "doubt": doubt, "consistent": consistent, "lost": lost}
     return summary, per
 
 

@@ -8,9 +8,12 @@ One seed's stage-2 figure moves by tens of percent on the demo vessel (208 test 
 3-epoch CPU schedule), so an ordering of variants is only read from means over seeds. A
 variant is an ablation name (geo, loc, azi), `full`, or `name=JSON` with stage-2 config
 overrides, e.g. `rollout={"history": "rollout"}` or `single={"view_offsets": [0]}` (the
-retrieval views: each variant is trained and scored with its own). The stage-1 model of
---models is used as it is (its features through the frozen-activation cache). The last column
-is the closed-loop over xhz ratio of stage 2 (#3's target: at most 1.25)."""
+retrieval views: each variant is trained and scored with its own). A "tracker" key holds
+edge.tracker.TrackerConfig overrides for the closed-loop walks instead, e.g.
+`gate={"tracker": {"ref_gate_m": 1.0}}`. The stage-1 model of --models is used as it is (its
+features through the frozen-activation cache). Closed loop is scored on the test split and, as
+`closed-loop-val`, on the val split (where defaults are chosen). The last column is the
+closed-loop over xhz ratio of stage 2 (#3's target: at most 1.25)."""
 from __future__ import annotations
 
 import argparse
@@ -68,6 +71,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     from proteus_edge.calib.ship import CoordNorm
+    from proteus_edge.edge.tracker import TrackerConfig
     from proteus_edge.model import evaluate as E
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.encode import DEFAULT_CACHE
@@ -85,6 +89,8 @@ def main(argv=None) -> int:
     jobs = [(name, cfg, seed) for name, cfg in variants for seed in range(args.seeds)]
     for name, cfg, seed in progress(jobs, total=len(jobs), description="stage-2 variants"):
         t0 = time.time()
+        cfg = dict(cfg)
+        tracker = TrackerConfig(**cfg.pop("tracker", {}))
         model, rep = train_stage2(table, desc, feats, norm,
                                   cfg | {"epochs": args.epochs, "seed": seed}, log=lambda *a: None)
         row = {"variant": name, "seed": seed, "train_s": round(time.time() - t0, 1),
@@ -92,17 +98,21 @@ def main(argv=None) -> int:
         runner = E.Stage2Runner.from_model(model, norm)
         views = tuple(rep["cfg"]["view_offsets"])
         if views not in queries:
-            queries[views] = E.survey_queries(table, desc, feats, "test", views)
-        Q = queries[views]
+            queries[views] = {split: E.survey_queries(table, desc, feats, split, views)
+                              for split in ("test", "val")}
+        Q = queries[views]["test"]
         row["view_offsets"] = list(views)
         for protocol in ("xhz", "closed-loop"):
-            s, _ = E.score(protocol, table, feats, runner, Q)
+            s, _ = E.score(protocol, table, feats, runner, Q, tracker)
             m = s["mean_over_decks"]
             row[protocol] = {k: m[k] for k in ("stage1_mean", "stage2_mean", "stage2_p90",
                                                "pinit_mean", "extrap_mean", "own_pinit_mean",
                                                "own_extrap_mean", "own_ref_mean") if k in m}
             if protocol == "closed-loop":
                 row[protocol]["last_first"] = s["over_time"]["stage2"]["ratio_last_first"]
+        s, _ = E.score("closed-loop", table, feats, runner, queries[views]["val"], tracker,
+                       own_track_baselines=False)
+        row["closed-loop-val"] = {"stage2_mean": s["mean_over_decks"]["stage2_mean"]}
         row["ratio_closed_loop_xhz"] = row["closed-loop"]["stage2_mean"] / row["xhz"]["stage2_mean"]
         runs.append(row)
 
@@ -110,7 +120,7 @@ def main(argv=None) -> int:
     for name, _ in variants:
         rows = [r for r in runs if r["variant"] == name]
         entry = {}
-        for protocol in ("xhz", "closed-loop"):
+        for protocol in ("xhz", "closed-loop", "closed-loop-val"):
             for key in rows[0][protocol]:
                 v = np.array([r[protocol][key] for r in rows])
                 entry[f"{protocol}/{key}"] = {"mean": float(v.mean()), "min": float(v.min()),
@@ -120,13 +130,13 @@ def main(argv=None) -> int:
                                           "max": float(v.max())}
         summary[name] = entry
     print(f"{'variant':16s} {'xhz stage-2':>20s} {'closed-loop stage-2':>22s} "
-          f"{'closed-loop p_init':>20s} {'own-track p_init':>20s} {'closed/xhz':>20s}   "
-          f"(mean over {args.seeds} seeds [min, max], metres)")
+          f"{'closed-loop p_init':>20s} {'own-track p_init':>20s} {'val closed-loop':>20s} "
+          f"{'closed/xhz':>20s}   (mean over {args.seeds} seeds [min, max], metres)")
     for name, e in summary.items():
         cell = lambda k: f"{e[k]['mean']:.3f} [{e[k]['min']:.2f}, {e[k]['max']:.2f}]"
         print(f"{name:16s} {cell('xhz/stage2_mean'):>20s} {cell('closed-loop/stage2_mean'):>22s} "
               f"{cell('closed-loop/pinit_mean'):>20s} {cell('closed-loop/own_pinit_mean'):>20s} "
-              f"{cell('ratio_closed_loop_xhz'):>20s}")
+              f"{cell('closed-loop-val/stage2_mean'):>20s} {cell('ratio_closed_loop_xhz'):>20s}")
     write_json(args.json, {"data": str(args.data), "models": str(args.models),
                            "epochs": args.epochs, "seeds": args.seeds, "runs": runs,
                            "summary": summary})

@@ -103,6 +103,8 @@ class LocalizerConfig:
     frame_period_s: float = TrackerConfig.frame_period_s
     doubt_frames: int = TrackerConfig.doubt_frames
     doubt_confidence: float = TrackerConfig.doubt_confidence
+    ref_gate_m: float = TrackerConfig.ref_gate_m
+    ref_gate_frames: int = TrackerConfig.ref_gate_frames
     ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
     # retrieve a panorama with its boresight crop alone, as a perspective camera does: one
     # stage-1 pass per frame instead of one per view, for a board that cannot afford the views

@@ -20,6 +20,10 @@ honest, with rules a robotics engineer can read and tune (numpy only; the edge r
   look-alike is clearly better) instead of throwing it onto the other deck.
 - reference: the best top-K reference on the held deck. (`rerank`, off by default: among those
   within `sim_slack` of the best, the one nearest the track's constant-velocity prediction.)
+  The reference gate (`ref_gate_m`): when the best one lies farther than `ref_gate_m` from the
+  prediction, the best-ranked agreeing reference within `ref_gate_m` of it is taken instead,
+  for at most `ref_gate_frames` frames in a row (then the ranking stands, so a track that went
+  wrong is pulled back by retrieval).
 - consistency: no top-K reference on the held deck within `gate_m` of the prediction and within
   `sim_slack` of the best similarity -> the frame disagrees with the track ("coasting": stage 2 still
   runs on the best reference, the estimate is flagged as not confirmed); after `reset_frames`
@@ -83,6 +87,15 @@ class TrackerConfig:
     # survey's test split it marks 9 % of the stage-2 frames, 39 % within 0.5 m against 66 %.
     doubt_frames: int = 4           # recent top-1 votes that must all name the decided deck
     doubt_confidence: float = 0.5   # the confidence cap while the deck is in doubt
+    # The reference gate (0: off). The top-K references are near ties (top-1 to top-5 cosine
+    # 0.002 apart, median, demo vessel), so which of them ranks first is close to chance, and
+    # in a corridor of identical door modules it is now and then a module or three away.
+    # Off by default, measured on the demo vessel (closed-loop stage-2 mean, 3 stage-2 seeds,
+    # a scratch comparison): at 1 m and 2 frames the survey's test split goes 0.642 -> 0.468 m,
+    # but its val split 0.663 -> 0.688 m (worse on every seed; the engine room, where the
+    # track is often the one that is off), and the inspection runs stay at 2.6 m.
+    ref_gate_m: float = 0.0         # best reference this far from the prediction: look for another
+    ref_gate_frames: int = 2        # frames in a row the gate may overrule the ranking
 
 
 class DeckVote:
@@ -145,6 +158,7 @@ class Tracker:
         self.votes: collections.deque = collections.deque(
             maxlen=max(1, self.config.doubt_frames))
         self.misses = 0             # disagreeing frames in a row
+        self.gated = 0              # frames in a row the reference gate overruled the ranking
         self._forget_deck()
 
     def _forget_deck(self) -> None:
@@ -156,6 +170,7 @@ class Tracker:
     def reset(self) -> None:
         self.history.clear()
         self.misses = 0
+        self.gated = 0
 
     def hint(self, deck: int | None) -> None:
         self.deck_vote.hint(deck)
@@ -251,6 +266,8 @@ class Tracker:
             if cfg.rerank:
                 agree = cands[near]
                 ref = int(agree[np.argmin(np.linalg.norm(self.positions[agree] - pred, axis=1))])
+            elif cfg.ref_gate_m > 0:
+                ref = self._gate(cands, near, pred)
             return Selection(ref, deck, switched, True, True, list(reversed(self.history)))
         self.misses += 1
         if self.misses >= cfg.reset_frames:
@@ -258,6 +275,19 @@ class Tracker:
             return Selection(int(cands[0]), deck, switched, True, False, None, track_reset=True)
         return Selection(int(cands[0]), deck, switched, True, False,
                          list(reversed(self.history)))
+
+    def _gate(self, cands: np.ndarray, near: np.ndarray, pred: np.ndarray) -> int:
+        """The reference gate: `cands` best first, `near` those that agree with the track."""
+        cfg = self.config
+        d = np.linalg.norm(self.positions[cands] - pred, axis=1)
+        if d[0] <= cfg.ref_gate_m or self.gated >= cfg.ref_gate_frames:
+            self.gated = 0          # the ranking stands
+            return int(cands[0])
+        close = np.flatnonzero(near & (d <= cfg.ref_gate_m))
+        if not len(close):
+            return int(cands[0])
+        self.gated += 1
+        return int(cands[close[0]])
 
     def retrieval_confidence(self, sel: Selection, top: np.ndarray, top_sims: np.ndarray,
                              ref_sim: float) -> float:

@@ -164,10 +164,11 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
 
 
 def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
-             split: str = "test", views=None) -> dict:
+             split: str = "test", views=None, tracker_config=None) -> dict:
     """One models folder under one protocol. `split` (xhz/closed-loop): the survey split whose
     yaw-0 crops are the queries ("val" is used to fit the confidence). `views`: the retrieval
-    views (None: the models folder's; SINGLE: the boresight crop alone, as `--single-view`)."""
+    views (None: the models folder's; SINGLE: the boresight crop alone, as `--single-view`).
+    `tracker_config`: the closed-loop tracker's rules (None: edge.tracker's defaults)."""
     if protocol not in PROTOCOLS:
         raise UserError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     ds = load_survey(data)
@@ -208,7 +209,7 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
             "order": np.concatenate([p[1].index for p in parts]),
             "exits": survey_exits(table)}
         out["runs"] = list(runs)
-    summary, per = score(protocol, table, feats, runner, queries)
+    summary, per = score(protocol, table, feats, runner, queries, tracker_config)
     out |= summary
     x = confidence.cues(per["sims"], per["r1_xy"], per["hist"], per["est"], per["pinit"],
                         per["wts"])

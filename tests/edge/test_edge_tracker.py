@@ -225,3 +225,29 @@ def test_deck_in_doubt_while_a_recent_top1_names_another_deck():
     assert sels[3].consistent and sels[3].history is not None
     tr.hint(1)                                                   # the controller says the deck
     assert not step(tr, [9]).deck_doubt
+
+
+def test_reference_gate_keeps_the_track_through_a_look_alike_module_for_a_few_frames():
+    # the corridor's modules repeat every 3 m: the best reference now and then jumps one
+    tr = Tracker(POS, DECK, TrackerConfig(gate_m=5.0, ref_gate_m=1.0, ref_gate_frames=2))
+    for i in (0, 1, 2):
+        step(tr, [i])
+    assert np.allclose(tr.predicted(), POS[3])
+    sel = step(tr, [6, 3, 4])                  # the best is 3 m ahead; x = 3 agrees with the track
+    assert sel.ref == 3 and sel.consistent
+    sel = step(tr, [7, 4], [0.90, 0.89])
+    assert sel.ref == 4                        # the second frame in a row: still gated
+    sel = step(tr, [8, 5], [0.90, 0.89])
+    assert sel.ref == 8                        # the third: the ranking stands again
+    # a best reference near the prediction is never overruled, and without a close agreeing
+    # candidate the ranking stands
+    tr = Tracker(POS, DECK, TrackerConfig(gate_m=5.0, ref_gate_m=1.0))
+    for i in (0, 1, 2):
+        step(tr, [i])
+    assert step(tr, [3, 4], [0.90, 0.89]).ref == 3
+    assert step(tr, [7, 8], [0.90, 0.89]).ref == 7           # 3 m and 4 m from x = 4: nothing to prefer
+    # off (the default of TrackerConfig when ref_gate_m is 0): the best reference
+    tr = Tracker(POS, DECK, TrackerConfig(gate_m=5.0, ref_gate_m=0.0))
+    for i in (0, 1, 2):
+        step(tr, [i])
+    assert step(tr, [6, 3], [0.90, 0.89]).ref == 6

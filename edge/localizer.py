@@ -6,8 +6,8 @@ perspective camera: its precomputed undistort-and-reproject tables) -> stage 1 (
 feature, one batched pass over the views) -> exact top-K cosine search (one matrix-vector product
 against the precomputed float32 map matrix: place descriptors of proteus_edge.views for a
 panorama, the crop descriptors for a perspective camera's single view) -> the tracker
-(edge/tracker.py: deck with hysteresis
-and the deck-exit rule, the best reference on the held deck, history kept honest) -> stage 2 with
+(edge/tracker.py: deck with hysteresis and the deck-exit rule, the best reference on the held
+deck, history kept honest) -> stage 2 with
 the rolling two-frame history (features, *estimated* positions, azimuths) -> confidence and
 status.
 
@@ -76,6 +76,18 @@ def sent_as_ok(consistent, deck_doubt, confidence, ok_confidence: float):
     confidence reaches `ok_confidence`. Scalars or arrays (`proteus-edge eval` uses it too)."""
     return np.logical_and(np.logical_and(consistent, np.logical_not(deck_doubt)),
                           np.asarray(confidence) >= ok_confidence)
+
+
+def confidence_model(calibration, several_views: bool) -> dict | None:
+    """The logistic confidence model (model/confidence.py's file, the manifest's "confidence")
+    for estimates retrieved with several views (its top level) or with the boresight crop alone
+    (its "single_view" entry when it has one, else the top level); None when there is none.
+    `proteus-edge eval` picks its model with this too."""
+    valid = lambda m: isinstance(m, dict) and "weights" in m
+    if not valid(calibration):
+        return None
+    single = calibration.get("single_view")
+    return single if not several_views and valid(single) else calibration
 
 
 def stated_confidence(confidence, deck_doubt, cap: float):
@@ -249,14 +261,12 @@ class Localizer:
         # confidence (manifest "confidence", fitted by model/confidence.py)
         self._stage2_outputs = [STAGE2_OUTPUT] + [n for n in ("p_init", "weights") if n in s2_out]
         self._stage2_extra: dict = {}
-        cal = self.bundle.manifest.get("confidence")
-        self.calibrated = cal if isinstance(cal, dict) and "weights" in cal and \
-            {"p_init", "weights"} <= set(self._stage2_outputs) else None
+        cal = self.bundle.manifest.get("confidence") \
+            if {"p_init", "weights"} <= set(self._stage2_outputs) else None
         # a frame retrieved with the boresight crop alone (a perspective camera, single_view)
         # gets the model fitted on that retrieval, when the manifest has one
-        single = self.calibrated.get("single_view") if self.calibrated is not None else None
-        self.calibrated_single = single if isinstance(single, dict) and "weights" in single \
-            else self.calibrated
+        self.calibrated = confidence_model(cal, several_views=True)
+        self.calibrated_single = confidence_model(cal, several_views=False)
 
     def _load_map(self) -> None:
         path = self.bundle.file("map.npz")

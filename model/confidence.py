@@ -67,15 +67,6 @@ def predict(model: dict, x: np.ndarray) -> np.ndarray:
     return 1 / (1 + np.exp(-np.clip(z @ np.asarray(model["weights"]) + model["bias"], -30, 30)))
 
 
-def for_retrieval(model: dict | None, several_views: bool) -> dict | None:
-    """The model for estimates retrieved with several views (the file's top level) or with one
-    crop (its "single_view" entry, when it has one; a file fitted on one-crop retrieval is that
-    model itself)."""
-    if model is None or several_views:
-        return model
-    return model.get("single_view", model)
-
-
 def save(model: dict, models_dir) -> None:
     (Path(models_dir) / "confidence.json").write_text(json.dumps(model, indent=2) + "\n")
 

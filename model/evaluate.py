@@ -26,7 +26,8 @@ import numpy as np
 import torch
 
 from proteus_edge.calib.ship import CoordNorm, deck_exits
-from proteus_edge.edge.localizer import LocalizerConfig, sent_as_ok, stated_confidence
+from proteus_edge.edge.localizer import (LocalizerConfig, confidence_model, sent_as_ok,
+                                         stated_confidence)
 from proteus_edge.edge.tracker import Tracker, TrackerConfig
 from proteus_edge.errors import UserError
 from proteus_edge.model import confidence, metrics
@@ -213,7 +214,7 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
     out |= summary
     x = confidence.cues(per["sims"], per["r1_xy"], per["hist"], per["est"], per["pinit"],
                         per["wts"])
-    conf_model = confidence.for_retrieval(confidence.load(models_dir), len(views) > 1)
+    conf_model = confidence_model(confidence.load(models_dir), len(views) > 1)
     if conf_model is not None:
         model_conf = confidence.predict(conf_model, x)
         # as the device states it: capped where the tracker's deck is in doubt

@@ -59,7 +59,10 @@ def test_replay_into_the_log_and_the_report(scene, tmp_path, mcap_check):
     assert r["accuracy"]["L2"]["frames"] == N - 1 and r["deck_accuracy"] == 1.0
     by_status = r["accuracy_by_status"]
     assert {k: v["frames"] for k, v in by_status.items()} == {"ok": N - 3, "coarse": 2}
-    assert by_status["ok"]["max_m"] >= by_status["ok"]["p90_m"] >= 0
+    # the same frames' errors, split by status instead of by deck
+    total = lambda acc: sum(a["frames"] * a["mean_m"] for a in acc.values())
+    assert total(by_status) == pytest.approx(total(r["accuracy"]))
+    assert by_status["ok"]["max_m"] >= by_status["ok"]["p90_m"]
     assert f"sent as ok: mean {by_status['ok']['mean_m']:.2f} m" in result.stdout
     assert set(r["stages"]) >= {"decode", "crop", "stage1", "retrieval", "stage2", "e2e"}
     assert r["e2e_p99_ms"] >= r["e2e_p50_ms"] > 0

@@ -245,7 +245,7 @@ def test_reference_gate_keeps_the_track_through_a_look_alike_module_for_a_few_fr
     for i in (0, 1, 2):
         step(tr, [i])
     assert step(tr, [3, 4], [0.90, 0.89]).ref == 3
-    assert step(tr, [7, 8], [0.90, 0.89]).ref == 7           # 3 m and 4 m from x = 4: nothing to prefer
+    assert step(tr, [7, 8], [0.90, 0.89]).ref == 7   # 3 m and 4 m from x = 4: none to prefer
     # off (the default of TrackerConfig when ref_gate_m is 0): the best reference
     tr = Tracker(POS, DECK, TrackerConfig(gate_m=5.0, ref_gate_m=0.0))
     for i in (0, 1, 2):

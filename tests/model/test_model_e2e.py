@@ -60,6 +60,7 @@ def test_confidence_is_fitted_for_the_views_and_for_the_crop_alone(trained, tmp_
     moved (to 4 and their median error) to give it both outcomes."""
     import shutil
 
+    from proteus_edge.edge.localizer import confidence_model
     from proteus_edge.model import confidence
     from proteus_edge.model.evaluate import evaluate
     from proteus_edge.model.train import fit_confidence
@@ -75,8 +76,8 @@ def test_confidence_is_fitted_for_the_views_and_for_the_crop_alone(trained, tmp_
     conf = confidence.load(M2)
     single = conf["single_view"]
     assert single["features"] == conf["features"] and single["weights"] != conf["weights"]
-    assert confidence.for_retrieval(conf, several_views=True) is conf
-    assert confidence.for_retrieval(conf, several_views=False) is single
+    assert confidence_model(conf, several_views=True) is conf
+    assert confidence_model(conf, several_views=False) is single
     # eval with the crop alone reports that model's reliability
     r = evaluate(data, M2, "closed-loop", cache, views=(0,))
     cues, doubt = r["_per_query"]["cues"], r["_per_query"]["doubt"]

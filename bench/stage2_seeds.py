@@ -57,7 +57,8 @@ def main(argv=None) -> int:
     ap.add_argument("--models", type=Path, default=Path(".cache/models-demo-7"))
     ap.add_argument("--variants", default="full,geo,loc,azi", help="comma-separated")
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--epochs", type=int, default=3,
+                    help="stage-2 epochs for variants that do not set their own")
     ap.add_argument("--cache", type=Path, default=None, help="frozen-activation cache")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--json", type=Path)
@@ -92,7 +93,7 @@ def main(argv=None) -> int:
         cfg = dict(cfg)
         tracker = TrackerConfig(**cfg.pop("tracker", {}))
         model, rep = train_stage2(table, desc, feats, norm,
-                                  cfg | {"epochs": args.epochs, "seed": seed}, log=lambda *a: None)
+                                  {"epochs": args.epochs} | cfg | {"seed": seed}, log=lambda *a: None)
         row = {"variant": name, "seed": seed, "train_s": round(time.time() - t0, 1),
                "best_epoch": rep["best_epoch"]}
         runner = E.Stage2Runner.from_model(model, norm)

@@ -1,9 +1,10 @@
 """`proteus-edge selftest --bundle B`: the health check a robot runs after a flash (and at boot).
 
 Loads both models through the real runtime path (bundle verification, ONNX Runtime sessions,
-map), localizes the recorded frames the bundle carries (`selftest/` in the manifest) until stage
-2 has its history, and checks the result and the per-frame latency against the manifest's
-budget. Exit 0 healthy, 1 unhealthy (the last line says why), 2 bad input."""
+map), localizes the recorded frames the bundle carries (`selftest/` in the manifest: survey
+panoramas, cut into every retrieval view as a 360° camera's frames are; older bundles carry
+single crops) until stage 2 has its history, and checks the result and the per-frame latency
+against the manifest's budget. Exit 0 healthy, 1 unhealthy (the last line says why), 2 bad input."""
 from __future__ import annotations
 
 import math
@@ -41,14 +42,18 @@ def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
     frames_meta = bundle.manifest.get("selftest") or []
     if not frames_meta:
         raise UserError(f"{bundle_path}: the manifest lists no selftest frames (re-export it)")
-    localizer = Localizer(bundle, threads=threads)
+    # Recorded panoramas come from the survey, whose yaw 0 is the map's azimuth 0, whatever
+    # mount yaw the robot's own camera has (bundles before panoramas carry crops: "kind" absent).
+    panos = [f.get("kind") == "pano" for f in frames_meta]
+    localizer = Localizer(bundle, threads=threads, pano_yaw_deg=0.0 if any(panos) else None)
     load_s = time.monotonic() - t0
     images = [read_image(bundle.file(f["image"])) for f in frames_meta]
     problems, estimates, latencies = [], [], []
     for rnd in range(max(1, repeat // len(images))):
         localizer.reset()
         for k, (img, meta) in enumerate(zip(images, frames_meta)):
-            frame = Frame(t_ns=int(meta["t_ms"]) * 1_000_000 + rnd, image=img, kind="perspective",
+            frame = Frame(t_ns=int(meta["t_ms"]) * 1_000_000 + rnd, image=img,
+                          kind="pano" if panos[k] else "perspective",
                           azimuth_deg=float(meta["azimuth_deg"]), seq=k)
             t = time.perf_counter()
             est = localizer.localize(frame)
@@ -74,14 +79,18 @@ def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
     return {"bundle": str(bundle_path), "release": bundle.id, "healthy": not problems,
             "problems": problems, "load_s": round(load_s, 3), "error_m": error,
             "status": last.status, "deck": last.deck, "latency_p50_ms": float(np.median(latencies)),
-            "latency_p99_ms": p99, "latency_budget_ms": budget, "timed_frames": len(latencies)}
+            "latency_p99_ms": p99, "latency_budget_ms": budget, "timed_frames": len(latencies),
+            # what was exercised: the panorama path with every retrieval view, or one crop
+            "views": len(localizer.view_offsets) if all(panos) else 1}
 
 
 def run_selftest(args) -> int:
     report = selftest(args.bundle, args.key, args.repeat, args.threads)
     write_json(args.json, report)
     if report["healthy"]:
-        print(f"selftest OK: release {report['release']}, error {report['error_m']:.2f} m, "
+        path = "panorama, %d views" % report["views"] if report["views"] > 1 else "one crop"
+        print(f"selftest OK: release {report['release']} ({path}), "
+              f"error {report['error_m']:.2f} m, "
               f"localize p99 {report['latency_p99_ms']:.1f} ms "
               f"(budget {report['latency_budget_ms']:.0f} ms)")
         return 0

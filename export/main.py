@@ -75,8 +75,11 @@ def _write_calib(path: Path, camera: Path | None, ship_frame: dict, mount_yaw: f
 
 
 def _write_selftest_frames(stage: Path, ds, table, size: int, n: int = 3) -> list[dict]:
-    """A few consecutive recorded crops (test split, yaw 0) that `proteus-edge selftest`
-    localizes on the robot after flashing: enough frames for stage 2's history to fill."""
+    """A few consecutive recorded frames (test split) that `proteus-edge selftest` localizes on
+    the robot after flashing: enough frames for stage 2's history to fill. Where the survey has
+    the frame's panorama, that file goes in as it was recorded ("kind": "pano"), so the health
+    check runs the panorama path of a 360° camera (every retrieval view, the crops cut on the
+    device) and times it; otherwise the yaw-0 crop ("kind": "crop", one view)."""
     import cv2
 
     from proteus_edge.model.data import load_view
@@ -92,10 +95,16 @@ def _write_selftest_frames(stage: Path, ds, table, size: int, n: int = 3) -> lis
     frames = []
     for k, r in enumerate(seq[:n]):
         name = f"selftest/{k:03d}.jpg"
-        rgb = load_view(ds, table.views[r], size)
-        cv2.imwrite(str(stage / name), np.ascontiguousarray(rgb[:, :, ::-1]),
-                    [cv2.IMWRITE_JPEG_QUALITY, 95])
-        frames.append({"image": name, "x": float(table.xy[r, 0]), "y": float(table.xy[r, 1]),
+        pano = ds.pano_path(table.views[r].frame)
+        if pano.is_file():
+            shutil.copyfile(pano, stage / name)
+        else:
+            rgb = load_view(ds, table.views[r], size)
+            cv2.imwrite(str(stage / name), np.ascontiguousarray(rgb[:, :, ::-1]),
+                        [cv2.IMWRITE_JPEG_QUALITY, 95])
+        # the survey's panoramas are the map's own: their yaw 0 is the map's azimuth 0
+        frames.append({"image": name, "kind": "pano" if pano.is_file() else "crop",
+                       "x": float(table.xy[r, 0]), "y": float(table.xy[r, 1]),
                        "deck": str(table.deck[r]), "azimuth_deg": 0.0,
                        "t_ms": int(table.views[r].frame.timestamp_ms)})
     return frames

@@ -7,7 +7,8 @@ Protocols (queries are yaw-0 crops; r2, r3 are the query's two previous frames):
   previous-frame positions are the system's own estimates; before two estimates exist the
   output is the stage-1 position (coarse), as on the device.
 - `separate-run`: database = every survey crop; queries = the frames of each inspection run
-  (DIR/runs/<run>/…), closed loop as above.
+  (DIR/runs/<run>/…), closed loop as above, each run walked as one sequence in timestamp order
+  across its scenes, as the device walks it.
 Reported beside stage 1 and stage 2 under every protocol: constant-velocity extrapolation
 from the same two previous positions the network gets (no image), and p_init (the
 similarity-weighted centroid). Closed-loop protocols also report error over time (first vs last
@@ -206,8 +207,8 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
             "q_desc": np.concatenate([p[2] for p in parts]),
             "q_deck": np.concatenate([p[1].deck for p in parts]),
             "q_yaw": np.concatenate([p[1].yaw for p in parts]),
-            "seq": np.concatenate([np.char.add(f"{p[0]}/", p[1].scene.astype(str)) for p in parts]),
-            "order": np.concatenate([p[1].index for p in parts]),
+            "seq": np.concatenate([run_sequence(name, t) for name, t, _, _ in parts]),
+            "order": np.concatenate([run_order(t) for _, t, _, _ in parts]),
             "exits": survey_exits(table)}
         out["runs"] = list(runs)
     summary, per = score(protocol, table, feats, runner, queries, tracker_config)
@@ -257,6 +258,20 @@ def survey_queries(table, desc, feats, split: str = "test", views=SINGLE) -> dic
             "db_feat": feats[db], "db_yaw": table.yaw[db], "db_deck": table.deck[db],
             "db_desc": place_descriptors(desc, partners[db], in_db),
             "exits": survey_exits(table)}
+
+
+def run_sequence(name: str, table) -> np.ndarray:
+    """An inspection run is one walk: the device's tracker carries its track and deck from one
+    scene (deck) of the run into the next, so the eval walks it as one sequence when the frames
+    carry timestamps; without them, each scene is a sequence of its own."""
+    if table.time_ms is None:
+        return np.char.add(f"{name}/", table.scene.astype(str))
+    return np.full(len(table.xy), name)
+
+
+def run_order(table) -> np.ndarray:
+    """The walking order within `run_sequence`: the timestamps, else the frame index."""
+    return table.index if table.time_ms is None else table.time_ms
 
 
 def survey_exits(table):

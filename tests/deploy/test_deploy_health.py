@@ -17,18 +17,21 @@ from proteus_edge.export.bundle import write_manifest  # noqa: E402
 N = 8
 
 
-def real_bundle(out: Path, budget_ms: float) -> Path:
-    """The edge test bundle plus three recorded frames for selftest and a latency budget."""
+def real_bundle(out: Path, budget_ms: float, kind: str = "crop") -> Path:
+    """The edge test bundle plus three recorded frames for selftest and a latency budget:
+    `kind` "pano" records the panoramas (a bundle retrieving with front and back views, as the
+    export writes for a survey with panoramas), "crop" the yaw-0 crops (one view)."""
     panos = [pano_image(i) for i in range(N)]
-    build_bundle(out, panos, [truth_xy(i) for i in range(N)], ["L2"] * N)
+    build_bundle(out, panos, [truth_xy(i) for i in range(N)], ["L2"] * N,
+                 view_offsets=(0, 180) if kind == "pano" else None)
     (out / "selftest").mkdir()
     frames = []
     for k, i in enumerate((3, 4, 5)):
-        cv2.imwrite(str(out / f"selftest/{k:03d}.jpg"), crop_for_map(panos[i], 0),
-                    [cv2.IMWRITE_JPEG_QUALITY, 95])
+        image = panos[i] if kind == "pano" else crop_for_map(panos[i], 0)
+        cv2.imwrite(str(out / f"selftest/{k:03d}.jpg"), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
         x, y = truth_xy(i)
-        frames.append({"image": f"selftest/{k:03d}.jpg", "x": x, "y": y, "deck": "L2",
-                       "azimuth_deg": 0.0, "t_ms": 1000 + 200 * k})
+        frames.append({"image": f"selftest/{k:03d}.jpg", "kind": kind, "x": x, "y": y,
+                       "deck": "L2", "azimuth_deg": 0.0, "t_ms": 1000 + 200 * k})
     manifest = json.loads((out / "manifest.json").read_text())
     manifest.pop("files")
     manifest.update(selftest=frames, latency_budget_ms=budget_ms)
@@ -36,11 +39,14 @@ def real_bundle(out: Path, budget_ms: float) -> Path:
     return out
 
 
-def test_selftest_localizes_the_recorded_frames(tmp_path):
-    report = selftest(real_bundle(tmp_path / "b", budget_ms=1000.0), repeat=9)
+@pytest.mark.parametrize("kind, views", [("crop", 1), ("pano", 2)])
+def test_selftest_localizes_the_recorded_frames(tmp_path, kind, views):
+    report = selftest(real_bundle(tmp_path / "b", budget_ms=1000.0, kind=kind), repeat=9)
     assert report["healthy"], report["problems"]
     assert report["status"] == "ok" and report["deck"] == "L2"
     assert report["error_m"] < 5.0 and report["timed_frames"] == 9
+    # the panoramas ran the 360° camera's path: cut on the device, retrieved with both views
+    assert report["views"] == views
 
 
 def test_flash_rolls_back_when_selftest_fails(tmp_path):

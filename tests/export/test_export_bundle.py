@@ -34,6 +34,12 @@ def test_export_is_reproducible(tiny_xhz, tiny_models, tmp_path):
     from proteus_edge.model.evaluate import survey_exits
     manifest = json.loads((tmp_path / "run0" / "bundle" / "manifest.json").read_text())
     assert manifest["deck_exits"] == {} == survey_exits(crop_table(load_survey(tiny_xhz)))
+    # The selftest frames are the survey's recorded panoramas, byte for byte, so the health
+    # check on the robot runs the 360° camera's path (cut on the device, every view).
+    assert [f["kind"] for f in manifest["selftest"]] == ["pano"] * 3
+    recorded = {sha(p) for p in tiny_xhz.glob("survey/*/pano/*.jpg")}
+    assert all(sha(tmp_path / "run0" / "bundle" / f["image"]) in recorded
+               for f in manifest["selftest"])
     # The int8 model really is quantized (not a copy of the fp32 file).
     import onnx
     ops = {n.op_type for n in onnx.load(str(tmp_path / "run0" / "bundle" / "stage1.onnx")).graph.node}

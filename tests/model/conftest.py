@@ -68,9 +68,11 @@ def make_tiny_xhz(root, frames: int = 36, run_frames: int = 18) -> None:
         world = tuple(np.concatenate([a[:24], b[24:]]) for a, b in zip(shared, own))
         xy = walk(frames, (0.0, deck.y_offset), 0.25, seed=k)
         write_scene(root / "survey", scene, xy, world)
-        # An inspection run: the same corridor walked again, offset by 8 cm.
+        # An inspection run: the same corridors walked again, offset by 8 cm, one deck after
+        # the other (one walk: the eval follows it across its scenes by timestamp).
         run_xy = xy[frames // 2 - run_frames // 2: frames // 2 + run_frames // 2] + 0.08
-        write_scene(root / "runs" / "run1", scene, run_xy, world, t0_ms=10_000_000)
+        write_scene(root / "runs" / "run1", scene, run_xy, world,
+                    t0_ms=10_000_000 + 200 * run_frames * k)
 
 
 @pytest.fixture(scope="session")

@@ -126,6 +126,26 @@ def test_eval_protocols(trained, protocol):
     assert "| efficientnet_lite0 | tra |" in r["markdown"]
 
 
+def test_an_inspection_run_is_walked_as_one_sequence_across_its_scenes(tiny_xhz):
+    """The device carries its track from one deck of a run into the next, so separate-run
+    walks a run's scenes as one sequence in timestamp order (per scene without timestamps)."""
+    from dataclasses import replace
+
+    from proteus_edge.model.data import crop_table
+    from proteus_edge.model.evaluate import run_order, run_sequence
+
+    table = crop_table(XHZDataset.load(tiny_xhz / "runs" / "run1"), yaws=[0])
+    assert set(run_sequence("run1", table)) == {"run1"}
+    walked = table.scene[np.argsort(run_order(table), kind="stable")]
+    # the fixture's run walks its decks one after the other
+    assert list(dict.fromkeys(walked)) == ["008", "011", "012", "018"]
+    assert all((walked[i] == walked[i + 1]) or walked[i + 1] not in walked[:i + 1]
+               for i in range(len(walked) - 1))
+    untimed = replace(table, time_ms=None)
+    assert set(run_sequence("run1", untimed)) == {f"run1/{s}" for s in np.unique(table.scene)}
+    assert np.array_equal(run_order(untimed), table.index)
+
+
 def test_eval_bad_input_is_one_clear_error(trained, tmp_path, capsys):
     data, _, cache, _ = trained
     assert cli(["eval", "--data", str(data), "--models", str(tmp_path / "none"),

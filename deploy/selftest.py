@@ -49,7 +49,10 @@ def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
     load_s = time.monotonic() - t0
     images = [read_image(bundle.file(f["image"])) for f in frames_meta]
     problems, estimates, latencies = [], [], []
-    for rnd in range(max(1, repeat // len(images))):
+    # Round 0 is checked but not timed: its first calls pay ONNX Runtime's one-time allocations
+    # and the remap tables of each view (computed on the first panorama), which the running
+    # device pays once at start.
+    for rnd in range(1 + max(1, repeat // len(images))):
         localizer.reset()
         for k, (img, meta) in enumerate(zip(images, frames_meta)):
             frame = Frame(t_ns=int(meta["t_ms"]) * 1_000_000 + rnd, image=img,
@@ -57,7 +60,8 @@ def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
                           azimuth_deg=float(meta["azimuth_deg"]), seq=k)
             t = time.perf_counter()
             est = localizer.localize(frame)
-            latencies.append((time.perf_counter() - t) * 1e3)
+            if rnd > 0:
+                latencies.append((time.perf_counter() - t) * 1e3)
             if rnd == 0:
                 estimates.append(est)
     last, meta = estimates[-1], frames_meta[-1]

@@ -26,9 +26,11 @@ from proteus_edge.report import write_json
 
 PRESETS = {
     # The sample vessel of the README.
-    # Stage 2 for 3 epochs. The default 12 take 206 s against 41 s for 3 (one core, the demo
-    # vessel's features cached) and were no better on one seed: closed loop 1.46 vs 1.30 m on
-    # test, 0.97 vs 1.05 m on val. The demo's budget is 30 min for everything (19.5 min with 3).
+    # Stage 2 for 3 epochs. The default 12 take ~185 s against ~40 s for 3 (the demo vessel's
+    # features cached) and, over 3 seeds, fit the paper's true-history protocol better (0.43 vs
+    # 0.53 m) but the closed loop little (val 0.646 vs 0.663 m, the best of 12 epochs against
+    # the best of 3 on the same val frames; on seed 0 it is worse, model/README.md). The
+    # demo's budget is 30 min for everything (22 min with 3).
     # int8 at the export defaults (int8 stem, percentile calibration) on this vessel: R@1
     # +2.4 points, stage-2 mean error -2.4 % over the decks, inside the default tolerances.
     "demo": {"seed": 7, "sim": [], "train": ["--epochs", "3"], "export": [],

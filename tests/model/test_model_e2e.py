@@ -2,6 +2,7 @@
 the three protocols; the models folder satisfies the export/edge contract."""
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -137,10 +138,8 @@ def test_an_inspection_run_is_walked_as_one_sequence_across_its_scenes(tiny_xhz)
     table = crop_table(XHZDataset.load(tiny_xhz / "runs" / "run1"), yaws=[0])
     assert set(run_sequence("run1", table)) == {"run1"}
     walked = table.scene[np.argsort(run_order(table), kind="stable")]
-    # the fixture's run walks its decks one after the other
-    assert list(dict.fromkeys(walked)) == ["008", "011", "012", "018"]
-    assert all((walked[i] == walked[i + 1]) or walked[i + 1] not in walked[:i + 1]
-               for i in range(len(walked) - 1))
+    # the fixture's run walks its decks one after the other, each in one stretch
+    assert [scene for scene, _ in itertools.groupby(walked)] == ["008", "011", "012", "018"]
     untimed = replace(table, time_ms=None)
     assert set(run_sequence("run1", untimed)) == {f"run1/{s}" for s in np.unique(table.scene)}
     assert np.array_equal(run_order(untimed), table.index)

@@ -1,10 +1,10 @@
 """`proteus-edge selftest --bundle B`: the health check a robot runs after a flash (and at boot).
 
 Loads both models through the real runtime path (bundle verification, ONNX Runtime sessions,
-map), localizes the recorded frames the bundle carries (`selftest/` in the manifest: survey
-panoramas, cut into every retrieval view as a 360° camera's frames are; older bundles carry
-single crops) until stage 2 has its history, and checks the result and the per-frame latency
-against the manifest's budget. Exit 0 healthy, 1 unhealthy (the last line says why), 2 bad input."""
+map), localizes the recorded frames the bundle carries (`selftest/` in the manifest: for a
+360° camera survey panoramas, cut into every retrieval view as its frames are; for a
+perspective camera, and in older bundles, single crops) until stage 2 has its history, and
+checks the result and the per-frame latency against the manifest's budget. Exit 0 healthy, 1 unhealthy (the last line says why), 2 bad input."""
 from __future__ import annotations
 
 import math
@@ -43,7 +43,7 @@ def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
     if not frames_meta:
         raise UserError(f"{bundle_path}: the manifest lists no selftest frames (re-export it)")
     # Recorded panoramas come from the survey, whose yaw 0 is the map's azimuth 0, whatever
-    # mount yaw the robot's own camera has (bundles before panoramas carry crops: "kind" absent).
+    # mount yaw the robot's own camera has (crops: "kind" "crop", or absent in older bundles).
     panos = [f.get("kind") == "pano" for f in frames_meta]
     localizer = Localizer(bundle, threads=threads, pano_yaw_deg=0.0 if any(panos) else None)
     load_s = time.monotonic() - t0

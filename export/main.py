@@ -74,12 +74,14 @@ def _write_calib(path: Path, camera: Path | None, ship_frame: dict, mount_yaw: f
                     + yaml.safe_dump(doc, sort_keys=True, default_flow_style=None))
 
 
-def _write_selftest_frames(stage: Path, ds, table, size: int, n: int = 3) -> list[dict]:
+def _write_selftest_frames(stage: Path, ds, table, size: int, n: int = 3,
+                           panorama: bool = True) -> list[dict]:
     """A few consecutive recorded frames (test split) that `proteus-edge selftest` localizes on
-    the robot after flashing: enough frames for stage 2's history to fill. Where the survey has
-    the frame's panorama, that file goes in as it was recorded ("kind": "pano"), so the health
-    check runs the panorama path of a 360° camera (every retrieval view, the crops cut on the
-    device) and times it; otherwise the yaw-0 crop ("kind": "crop", one view)."""
+    the robot after flashing: enough frames for stage 2's history to fill. For a 360° camera
+    (`panorama`), where the survey has the frame's panorama, that file goes in as it was
+    recorded ("kind": "pano"), so the health check runs the camera's path (every retrieval
+    view, the crops cut on the device) and times it; for a perspective camera, or without the
+    panorama, the yaw-0 crop ("kind": "crop", one view, as a perspective camera retrieves)."""
     import cv2
 
     from proteus_edge.model.data import load_view
@@ -96,14 +98,15 @@ def _write_selftest_frames(stage: Path, ds, table, size: int, n: int = 3) -> lis
     for k, r in enumerate(seq[:n]):
         name = f"selftest/{k:03d}.jpg"
         pano = ds.pano_path(table.views[r].frame)
-        if pano.is_file():
+        pano = pano if panorama and pano.is_file() else None
+        if pano is not None:
             shutil.copyfile(pano, stage / name)
         else:
             rgb = load_view(ds, table.views[r], size)
             cv2.imwrite(str(stage / name), np.ascontiguousarray(rgb[:, :, ::-1]),
                         [cv2.IMWRITE_JPEG_QUALITY, 95])
         # the survey's panoramas are the map's own: their yaw 0 is the map's azimuth 0
-        frames.append({"image": name, "kind": "pano" if pano.is_file() else "crop",
+        frames.append({"image": name, "kind": "crop" if pano is None else "pano",
                        "x": float(table.xy[r, 0]), "y": float(table.xy[r, 1]),
                        "deck": str(table.deck[r]), "azimuth_deg": 0.0,
                        "t_ms": int(table.views[r].frame.timestamp_ms)})
@@ -295,7 +298,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
                      deck=np.array([XHZ_DECKS.by_name(d).index for d in table.deck], np.int8),
                      source_ids=source_ids,
                      view_partners=table.partners(views).astype(np.int32))
-        selftest = _write_selftest_frames(stage, ds, table, size[0])
+        selftest = _write_selftest_frames(stage, ds, table, size[0], panorama=camera is None)
         _write_calib(stage / "calib.yaml", camera, ShipFrame(decks=XHZ_DECKS, norm=norm).to_dict(),
                      mount_yaw)
         fields = {

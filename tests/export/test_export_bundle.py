@@ -72,3 +72,20 @@ def test_user_stage1_with_other_feature_dim_is_refused(tiny_xhz, tiny_models, tm
         export(tiny_models, tiny_xhz, out, "int8", calib_images=16, stage1_onnx=path)
     assert "\n" not in str(err.value)
     assert not out.exists()
+
+
+def test_selftest_frames_follow_the_camera(tiny_xhz, tmp_path):
+    """A 360° camera's bundle carries the recorded panoramas; a perspective camera's the crops
+    it retrieves with, at the map's crop size."""
+    from proteus_edge.export.main import _write_selftest_frames
+    from proteus_edge.model.data import crop_table, load_survey
+    from proteus_edge.xhz import read_image
+
+    ds = load_survey(tiny_xhz)
+    table = crop_table(ds)
+    for panorama, kind, shape in ((True, "pano", (64, 128, 3)), (False, "crop", (48, 48, 3))):
+        stage = tmp_path / kind
+        stage.mkdir()
+        frames = _write_selftest_frames(stage, ds, table, 48, panorama=panorama)
+        assert [f["kind"] for f in frames] == [kind] * 3
+        assert all(read_image(stage / f["image"]).shape == shape for f in frames)

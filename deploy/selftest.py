@@ -84,8 +84,8 @@ def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
             "problems": problems, "load_s": round(load_s, 3), "error_m": error,
             "status": last.status, "deck": last.deck, "latency_p50_ms": float(np.median(latencies)),
             "latency_p99_ms": p99, "latency_budget_ms": budget, "timed_frames": len(latencies),
-            # what was exercised: the panorama path with every retrieval view, or one crop
-            "views": len(localizer.view_offsets) if all(panos) else 1}
+            # what was exercised: the crops the last frame was retrieved with
+            "views": last.views}
 
 
 def run_selftest(args) -> int:

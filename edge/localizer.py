@@ -143,6 +143,7 @@ class Estimate:
     coarse_y: float = math.nan
     deck_switched: bool = False
     stage2_ran: bool = False
+    views: int = 1                  # crops retrieved with (the panorama's views, or one)
     latency_ms: dict = field(default_factory=dict)
 
 
@@ -502,7 +503,7 @@ class Localizer:
             deck_index=deck, status=status, confidence=confidence,
             reference_id=self.source_ids[ref], reference_index=ref, similarity=sim,
             azimuth_deg=float(azimuth), coarse_x=float(coarse[0]), coarse_y=float(coarse[1]),
-            deck_switched=switched, stage2_ran=stage2_ms is not None,
+            deck_switched=switched, stage2_ran=stage2_ms is not None, views=len(views),
             latency_ms={"crop": (t1 - t0) * 1e3, "stage1": (t2 - t1) * 1e3,
                         "retrieval": (t3 - t2) * 1e3,
                         "stage2": stage2_ms if stage2_ms is not None else 0.0,

@@ -83,8 +83,9 @@ class TrackerConfig:
     # and off (a scratch comparison; the reports' `status_ok` gives the "on" side): on the
     # inspection runs it marks 13 of the 14 frames on a wrong deck (50 m off, stated
     # confidence 0.76 without it) and half the stage-2 frames, 31 % of those within 0.5 m
-    # against 74 % of the rest; the frames sent as "ok" go from 133 (mean error 4.72 m) to 98 (0.23 m). On the
-    # survey's test split it marks 9 % of the stage-2 frames, 39 % within 0.5 m against 66 %.
+    # against 74 % of the rest; the frames sent as "ok" go from 133 (mean error 4.72 m) to 98
+    # (0.23 m). On the survey's test split it marks 9 % of the stage-2 frames, 39 % within
+    # 0.5 m against 66 %.
     doubt_frames: int = 4           # recent top-1 votes that must all name the decided deck
     doubt_confidence: float = 0.5   # the confidence cap while the deck is in doubt
     # The reference gate (0: off). The top-K references are near ties (top-1 to top-5 cosine

@@ -97,16 +97,16 @@ def _write_selftest_frames(stage: Path, ds, table, size: int, n: int = 3,
     frames = []
     for k, r in enumerate(seq[:n]):
         name = f"selftest/{k:03d}.jpg"
-        pano = ds.pano_path(table.views[r].frame)
-        pano = pano if panorama and pano.is_file() else None
-        if pano is not None:
-            shutil.copyfile(pano, stage / name)
+        recorded = ds.pano_path(table.views[r].frame)
+        as_pano = panorama and recorded.is_file()
+        if as_pano:
+            shutil.copyfile(recorded, stage / name)
         else:
             rgb = load_view(ds, table.views[r], size)
             cv2.imwrite(str(stage / name), np.ascontiguousarray(rgb[:, :, ::-1]),
                         [cv2.IMWRITE_JPEG_QUALITY, 95])
         # the survey's panoramas are the map's own: their yaw 0 is the map's azimuth 0
-        frames.append({"image": name, "kind": "crop" if pano is None else "pano",
+        frames.append({"image": name, "kind": "pano" if as_pano else "crop",
                        "x": float(table.xy[r, 0]), "y": float(table.xy[r, 1]),
                        "deck": str(table.deck[r]), "azimuth_deg": 0.0,
                        "t_ms": int(table.views[r].frame.timestamp_ms)})

@@ -198,6 +198,7 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
             rdesc = place_descriptors(rdesc, rtable.partners(views))
             query = rtable.yaw == 0
             parts.append((name, rtable.subset(query), rdesc[query], rfeat[query]))
+        walks = [run_walk(name, t) for name, t, _, _ in parts]
         queries = {
             "q": None, "db_xy": table.xy, "db_feat": feats, "db_yaw": table.yaw,
             "db_desc": place_descriptors(desc, table.partners(views)),
@@ -207,8 +208,8 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
             "q_desc": np.concatenate([p[2] for p in parts]),
             "q_deck": np.concatenate([p[1].deck for p in parts]),
             "q_yaw": np.concatenate([p[1].yaw for p in parts]),
-            "seq": np.concatenate([run_sequence(name, t) for name, t, _, _ in parts]),
-            "order": np.concatenate([run_order(t) for _, t, _, _ in parts]),
+            "seq": np.concatenate([seq for seq, _ in walks]),
+            "order": np.concatenate([order for _, order in walks]),
             "exits": survey_exits(table)}
         out["runs"] = list(runs)
     summary, per = score(protocol, table, feats, runner, queries, tracker_config)
@@ -260,18 +261,14 @@ def survey_queries(table, desc, feats, split: str = "test", views=SINGLE) -> dic
             "exits": survey_exits(table)}
 
 
-def run_sequence(name: str, table) -> np.ndarray:
-    """An inspection run is one walk: the device's tracker carries its track and deck from one
-    scene (deck) of the run into the next, so the eval walks it as one sequence when the frames
-    carry timestamps; without them, each scene is a sequence of its own."""
+def run_walk(name: str, table) -> tuple[np.ndarray, np.ndarray]:
+    """(sequence, order) of an inspection run's frames. A run is one walk: the device's tracker
+    carries its track and deck from one scene (deck) of the run into the next, so the eval walks
+    it as one sequence in timestamp order when the frames carry timestamps; without them, each
+    scene is a sequence of its own, in frame order."""
     if table.time_ms is None:
-        return np.char.add(f"{name}/", table.scene.astype(str))
-    return np.full(len(table.xy), name)
-
-
-def run_order(table) -> np.ndarray:
-    """The walking order within `run_sequence`: the timestamps, else the frame index."""
-    return table.index if table.time_ms is None else table.time_ms
+        return np.char.add(f"{name}/", table.scene.astype(str)), table.index
+    return np.full(len(table.xy), name), table.time_ms
 
 
 def survey_exits(table):

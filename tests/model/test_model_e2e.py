@@ -133,16 +133,17 @@ def test_an_inspection_run_is_walked_as_one_sequence_across_its_scenes(tiny_xhz)
     from dataclasses import replace
 
     from proteus_edge.model.data import crop_table
-    from proteus_edge.model.evaluate import run_order, run_sequence
+    from proteus_edge.model.evaluate import run_walk
 
     table = crop_table(XHZDataset.load(tiny_xhz / "runs" / "run1"), yaws=[0])
-    assert set(run_sequence("run1", table)) == {"run1"}
-    walked = table.scene[np.argsort(run_order(table), kind="stable")]
+    seq, order = run_walk("run1", table)
+    assert set(seq) == {"run1"}
+    walked = table.scene[np.argsort(order, kind="stable")]
     # the fixture's run walks its decks one after the other, each in one stretch
     assert [scene for scene, _ in itertools.groupby(walked)] == ["008", "011", "012", "018"]
-    untimed = replace(table, time_ms=None)
-    assert set(run_sequence("run1", untimed)) == {f"run1/{s}" for s in np.unique(table.scene)}
-    assert np.array_equal(run_order(untimed), table.index)
+    seq, order = run_walk("run1", replace(table, time_ms=None))
+    assert set(seq) == {f"run1/{s}" for s in np.unique(table.scene)}
+    assert np.array_equal(order, table.index)
 
 
 def test_eval_bad_input_is_one_clear_error(trained, tmp_path, capsys):

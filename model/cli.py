@@ -37,6 +37,9 @@ def register(sub) -> None:
     p.add_argument("--history-noise", type=float,
                    help="scale (m) of the offset put on the previous-frame positions in training "
                         "(default 2; 0 = the paper's true history)")
+    p.add_argument("--yaw-encoding", choices=("degrees", "sincos"),
+                   help="azimuths into stage 2's psi_yaw: the paper's degrees, or sin and cos "
+                        "(359 and 1 degrees are neighbours)")
     p.add_argument("--tuples-per-epoch", type=int,
                    help="stage-2 tuples drawn per epoch (CPU default 1600; 0 = all, as the paper)")
     p.add_argument("--views", type=_offsets, metavar="DEG[,DEG…]",
@@ -84,7 +87,7 @@ def _train(args: argparse.Namespace) -> int:
     s2 = {"ablate": args.ablate, "seed": args.seed}
     for key, val in (("epochs", args.epochs), ("lr", args.lr), ("r1_source", args.r1_source),
                      ("history_noise", args.history_noise), ("history", args.history),
-                     ("view_offsets", args.views),
+                     ("view_offsets", args.views), ("yaw_encoding", args.yaw_encoding),
                      ("tuples_per_epoch", None if args.tuples_per_epoch is None
                       else (args.tuples_per_epoch or None))):
         if val is not None:

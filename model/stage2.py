@@ -28,7 +28,9 @@ Guards beyond the paper's text (needed for finite outputs): non-finite features 
 v1 ~ 0 (r1 and r2 at the same place) falls back to e_x = (1, 0); theta is 0 for a zero-length
 pair; distances use a clamped sqrt so gradients stay finite.
 Azimuths enter psi_yaw divided by 180 (a fixed rescale of psi_yaw's first layer, equivalent to
-feeding degrees, but better conditioned for AdamW).
+feeding degrees, but better conditioned for AdamW). `yaw_encoding="sincos"` (beyond the paper)
+feeds [sin y; cos y] of the four azimuths instead, so 359 and 1 degrees are neighbours, as the
+headings are; the graph input stays degrees.
 Lengths in metres (`unit_m`, metres per normalized unit, = coord_norm scale / 2): the pair
 descriptors' dx, dy, d enter psi_pair multiplied by unit_m, and psi_reg's delta_local is divided
 by it, so both sides stay in the paper's normalized space. Again a fixed rescale of a first and a
@@ -52,6 +54,7 @@ from proteus_edge.errors import UserError
 from proteus_edge.views import SINGLE
 
 ABLATIONS = ("geo", "loc", "azi")
+YAW_ENCODINGS = ("degrees", "sincos")
 PAIRS = ((0, 1), (0, 2), (1, 2))
 EPS = 1e-6
 
@@ -125,14 +128,18 @@ def local_frame(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 class Stage2Model(nn.Module):
     def __init__(self, feature_dim: int, dim: int = 768, heads: int = 8, tau: float = 10.0,
                  ablate: str | None = None, pair_dim: int = 384, yaw_dim: int = 128,
-                 unit_m: float = 1.0):
+                 unit_m: float = 1.0, yaw_encoding: str = "degrees"):
         super().__init__()
         if ablate not in (None, *ABLATIONS):
             raise UserError(f"unknown ablation {ablate!r}; choose one of {', '.join(ABLATIONS)}")
+        if yaw_encoding not in YAW_ENCODINGS:
+            raise UserError(f"unknown yaw encoding {yaw_encoding!r}; choose one of "
+                            f"{', '.join(YAW_ENCODINGS)}")
         self.feature_dim, self.dim, self.heads, self.tau = feature_dim, dim, heads, float(tau)
         self.ablate = ablate
         self.pair_dim, self.yaw_dim = pair_dim, yaw_dim
         self.unit_m = float(unit_m)
+        self.yaw_encoding = yaw_encoding
         self.phi = nn.Linear(feature_dim, dim)
         self.self_att = Attention(dim, heads)
         self.self_norm = nn.LayerNorm(dim)
@@ -144,7 +151,7 @@ class Stage2Model(nn.Module):
             self.psi_geo = mlp(3 * pair_dim, dim, dim)
             reg_in += dim
         if ablate != "azi":
-            self.psi_yaw = mlp(4, yaw_dim, yaw_dim)
+            self.psi_yaw = mlp(8 if yaw_encoding == "sincos" else 4, yaw_dim, yaw_dim)
             reg_in += yaw_dim
         self.psi_reg = mlp(reg_in, 512, 256, 2)
 
@@ -171,7 +178,7 @@ class Stage2Model(nn.Module):
             parts.append(self.psi_geo(g.flatten(1)))
         parts.append(p_init)
         if self.ablate != "azi":
-            parts.append(self.psi_yaw(azimuths / 180.0))
+            parts.append(self.psi_yaw(self.encode_yaw(azimuths)))
         delta = self.psi_reg(torch.cat(parts, dim=-1)) / self.unit_m   # metres -> normalized
         if self.ablate == "azi":   # keep `azimuths` a graph input so every variant has one contract
             delta = delta + 0.0 * azimuths[:, :2]
@@ -182,10 +189,17 @@ class Stage2Model(nn.Module):
             position = c + (T @ delta.unsqueeze(-1)).squeeze(-1)
         return position, p_init, w
 
+    def encode_yaw(self, azimuths: torch.Tensor) -> torch.Tensor:
+        if self.yaw_encoding == "sincos":
+            rad = azimuths * (math.pi / 180.0)
+            return torch.cat([torch.sin(rad), torch.cos(rad)], dim=-1)
+        return azimuths / 180.0
+
     def config(self) -> dict:
         return {"feature_dim": self.feature_dim, "dim": self.dim, "heads": self.heads,
                 "tau": self.tau, "ablate": self.ablate, "pair_dim": self.pair_dim,
                 "yaw_dim": self.yaw_dim, "unit_m": self.unit_m,
+                "yaw_encoding": self.yaw_encoding,
                 "inputs": {"query_feature": ["N", self.feature_dim],
                            "ref_features": ["N", 3, self.feature_dim],
                            "ref_positions": ["N", 3, 2], "azimuths": ["N", 4]},
@@ -233,6 +247,7 @@ def load_stage2(models_dir: str | Path) -> Stage2Model:
         raise UserError(f"{weights} is missing")
     model = Stage2Model(int(cfg["feature_dim"]), int(cfg["dim"]), int(cfg["heads"]),
                         float(cfg["tau"]), cfg.get("ablate"), int(cfg.get("pair_dim", 384)),
-                        int(cfg.get("yaw_dim", 128)), float(cfg.get("unit_m", 1.0)))
+                        int(cfg.get("yaw_dim", 128)), float(cfg.get("unit_m", 1.0)),
+                        cfg.get("yaw_encoding", "degrees"))
     model.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
     return model.eval()

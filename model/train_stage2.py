@@ -66,6 +66,12 @@ STAGE2_DEFAULTS = {
     # network in metres); "normalized": the plain network. bench/stage2_seeds.py, demo vessel,
     # 3 epochs, 3 seeds, test split: xhz 0.62 vs 0.87 m, closed loop 1.20 vs 1.27 m.
     "lengths_in": "metres",
+    # azimuths into psi_yaw: "degrees" (the paper's, /180) or "sincos" (stage2.Stage2Model: 359
+    # and 1 degrees are neighbours, for a camera whose heading sweeps through north). Not the
+    # default: bench/stage2_seeds.py, demo vessel, 3 epochs, 6 seeds, test split, degrees vs
+    # sincos: xhz 0.432 vs 0.439 m, closed loop 0.614 vs 0.630 m, val closed loop 0.662 vs
+    # 0.669 m. (On the survey the crops' yaws are six fixed values, which both encode apart.)
+    "yaw_encoding": "degrees",
 }
 PAPER_SCHEDULE = {"epochs": 300, "lr": 2e-5, "warmup_frac": 0.1, "tuples_per_epoch": None}
 
@@ -179,7 +185,7 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
     torch.manual_seed(cfg["seed"])
     unit_m = norm.scale / 2.0 if cfg["lengths_in"] == "metres" else 1.0
     model = Stage2Model(feats.shape[1], cfg["dim"], cfg["heads"], cfg["tau"], cfg["ablate"],
-                        unit_m=unit_m)
+                        unit_m=unit_m, yaw_encoding=cfg["yaw_encoding"])
     views = tuple(cfg["view_offsets"])
     crop_desc, desc = desc, place_descriptors(desc, table.partners(views))   # retrieval
     sampler = TupleSampler(table, desc, norm, cfg)

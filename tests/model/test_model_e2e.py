@@ -38,6 +38,7 @@ def test_models_folder_contract(trained):
     assert s1["descriptor_dim"] == 512 and s1["feature_dim"] == 2560 and s1["mode"] == "tra"
     assert s1["input_size"] == [64, 64] and s1["normalization"] == "inside"
     assert s2["tau"] == 10.0 and s2["ablate"] is None and s2["feature_dim"] == 2560
+    assert s2["yaw_encoding"] == "degrees"      # the paper's azimuths unless asked otherwise
     report = json.loads((M / "train_report.json").read_text())
     assert report == json.loads((out / "train.json").read_text())
     assert len(report["stage1"]["val_r1_by_epoch"]) == 2
@@ -168,3 +169,17 @@ def test_ablation_shares_stage1_and_fills_the_ablation_table(trained):
     r = json.loads(path.read_text())
     assert "| Full model |" in r["markdown"] and "| w/o Loc |" in r["markdown"]
     assert r["others"][0]["ablate"] == "loc"
+
+
+def test_yaw_encoding_flag_reaches_the_models_folder_and_eval(trained):
+    data, M, cache, out = trained
+    M_sc = out / "M_sincos"
+    assert cli(["train", "--data", str(data), "--out", str(M_sc), "--stage", "2",
+                "--stage1-from", str(M), "--yaw-encoding", "sincos", "--epochs", "1",
+                "--cache", str(cache)]) == 0
+    assert json.loads((M_sc / "stage2.json").read_text())["yaw_encoding"] == "sincos"
+    assert load_stage2(M_sc).yaw_encoding == "sincos"
+    path = out / "eval-sincos.json"
+    assert cli(["eval", "--data", str(data), "--models", str(M_sc), "--cache", str(cache),
+                "--json", str(path)]) == 0
+    assert np.isfinite(json.loads(path.read_text())["mean_over_decks"]["stage2_mean"])

@@ -23,9 +23,9 @@ def inputs(n=4, seed=0, positions=None):
             torch.rand(n, 4, generator=g) * 300)
 
 
-def small(ablate=None):
+def small(ablate=None, yaw_encoding="degrees"):
     torch.manual_seed(0)
-    return Stage2Model(F, dim=48, heads=4, ablate=ablate).eval()
+    return Stage2Model(F, dim=48, heads=4, ablate=ablate, yaw_encoding=yaw_encoding).eval()
 
 
 def test_pair_descriptors_and_local_frame_follow_the_equations():
@@ -133,9 +133,11 @@ def test_loss_matches_the_paper():
     assert float(total) == pytest.approx(1.0 * l_abs + 0.2 * l_geo, abs=1e-5)
 
 
-@pytest.mark.parametrize("ablate", [None, "geo", "loc", "azi"])
-def test_stage2_onnx_matches_torch_including_degenerate_geometry(tmp_path, ablate):
-    m = small(ablate)
+@pytest.mark.parametrize("ablate,yaw_encoding", [(None, "degrees"), ("geo", "degrees"),
+                                                ("loc", "degrees"), ("azi", "degrees"),
+                                                (None, "sincos")])
+def test_stage2_onnx_matches_torch_including_degenerate_geometry(tmp_path, ablate, yaw_encoding):
+    m = small(ablate, yaw_encoding)
     path = tmp_path / "s2.onnx"
     torch.onnx.export(m, inputs(2), str(path), input_names=NAMES_IN, output_names=NAMES_OUT,
                       dynamic_axes={k: {0: "N"} for k in NAMES_IN + NAMES_OUT},
@@ -154,6 +156,28 @@ def test_stage2_onnx_matches_torch_including_degenerate_geometry(tmp_path, ablat
         assert np.abs(a - b.numpy()).max() < 1e-4
 
 
+def test_sincos_azimuths_are_periodic_and_degrees_are_not():
+    """A heading of 359 degrees is 2 degrees from 1 degree: with "sincos" a turn by 360 changes
+    nothing, and 359 and 1 are closer than 1 and 5; raw degrees see 359 and 1 as far apart."""
+    fq, fr, p, az = inputs()
+    sincos, degrees = small(yaw_encoding="sincos"), small()
+    az_359, az_1, az_5 = torch.full_like(az, 359.0), torch.full_like(az, 1.0), torch.full_like(az, 5.0)
+    with torch.no_grad():
+        for m, periodic in ((sincos, True), (degrees, False)):
+            out = lambda a: m(fq, fr, p, a)[0]
+            assert torch.allclose(out(az), out(az + 360.0), atol=1e-5) == periodic
+            near = (out(az_359) - out(az_1)).abs().max()
+            assert (near < (out(az_1) - out(az_5)).abs().max()) == periodic
+    assert torch.allclose(sincos.encode_yaw(az_359), sincos.encode_yaw(torch.full_like(az, -1.0)),
+                          atol=1e-6)
+
+
+def test_unknown_yaw_encoding_is_refused():
+    from proteus_edge.errors import UserError
+    with pytest.raises(UserError, match="yaw encoding"):
+        Stage2Model(F, dim=48, heads=4, yaw_encoding="radians")
+
+
 def test_save_load_roundtrip(tmp_path):
     m = small("azi")
     save_stage2(m, tmp_path, {"min": [0.0, -80.0], "scale": 160.0})
@@ -164,6 +188,17 @@ def test_save_load_roundtrip(tmp_path):
     import json
     cfg = json.loads((tmp_path / "stage2.json").read_text())
     assert cfg["tau"] == 10.0 and cfg["ablate"] == "azi" and cfg["coord_norm"]["scale"] == 160.0
+    assert cfg["yaw_encoding"] == "degrees"
+
+
+def test_save_load_keeps_the_yaw_encoding(tmp_path):
+    m = small(yaw_encoding="sincos")
+    save_stage2(m, tmp_path, {"min": [0.0, -80.0], "scale": 160.0})
+    back = load_stage2(tmp_path)
+    assert back.yaw_encoding == "sincos"
+    args = inputs()
+    with torch.no_grad():
+        assert torch.allclose(m(*args)[0], back(*args)[0])
 
 
 def test_metre_lengths_are_a_fixed_rescale_of_the_papers_network(tmp_path):

@@ -161,7 +161,7 @@ def test_sincos_azimuths_are_periodic_and_degrees_are_not():
     nothing, and 359 and 1 are closer than 1 and 5; raw degrees see 359 and 1 as far apart."""
     fq, fr, p, az = inputs()
     sincos, degrees = small(yaw_encoding="sincos"), small()
-    az_359, az_1, az_5 = torch.full_like(az, 359.0), torch.full_like(az, 1.0), torch.full_like(az, 5.0)
+    az_359, az_1, az_5 = (torch.full_like(az, deg) for deg in (359.0, 1.0, 5.0))
     with torch.no_grad():
         for m, periodic in ((sincos, True), (degrees, False)):
             out = lambda a: m(fq, fr, p, a)[0]

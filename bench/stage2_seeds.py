@@ -13,7 +13,11 @@ edge.tracker.TrackerConfig overrides for the closed-loop walks instead, e.g.
 `gate={"tracker": {"ref_gate_m": 1.0}}`. The stage-1 model of --models is used as it is (its
 features through the frozen-activation cache). Closed loop is scored on the test split and, as
 `closed-loop-val`, on the val split (where defaults are chosen). The last column is the
-closed-loop over xhz ratio of stage 2 (#3's target: at most 1.25)."""
+closed-loop over xhz ratio of stage 2 (#3's target: at most 1.25). The JSON summary gives mean,
+median, min and max over the seeds: one seed that lands far off moves the mean of a few seeds.
+`--keep DIR` writes each trained variant and seed as a models folder (DIR/NAME-seedK, stage 1
+copied from --models, no confidence model) that `proteus-edge eval` and scratch probes can load
+without training again."""
 from __future__ import annotations
 
 import argparse
@@ -36,6 +40,24 @@ def parse_variant(text: str) -> tuple[str, dict]:
     if text in ABLATIONS:
         return f"w/o {text}", {"ablate": text}
     raise SystemExit(f"stage2_seeds: unknown variant {text!r} (full, geo, loc, azi or name=JSON)")
+
+
+def spread(v: np.ndarray) -> dict:
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "min": float(v.min()),
+            "max": float(v.max())}
+
+
+def keep_models(root: Path, name: str, stage1_dir: Path, model, norm, rep: dict, save_stage2):
+    """A models folder for one trained variant: stage 1 as it is, stage 2 as trained."""
+    import shutil
+
+    out = root / name.replace("/", "_").replace(" ", "_")
+    out.mkdir(parents=True, exist_ok=True)
+    for f in ("stage1.pt", "stage1.json"):
+        shutil.copyfile(stage1_dir / f, out / f)
+    save_stage2(model, out, norm.to_dict(),
+                {"view_offsets": [int(v) for v in rep["cfg"]["view_offsets"]]})
+    return out
 
 
 def split_variants(text: str) -> list[str]:
@@ -61,6 +83,7 @@ def main(argv=None) -> int:
                     help="stage-2 epochs for variants that do not set their own")
     ap.add_argument("--cache", type=Path, default=None, help="frozen-activation cache")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--keep", type=Path, help="write each variant and seed as a models folder here")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     if not (args.models / "stage1.json").is_file():
@@ -76,7 +99,7 @@ def main(argv=None) -> int:
     from proteus_edge.model import evaluate as E
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.encode import DEFAULT_CACHE
-    from proteus_edge.model.stage2 import read_stage2_config
+    from proteus_edge.model.stage2 import read_stage2_config, save_stage2
     from proteus_edge.model.train import survey_features
     from proteus_edge.model.train_stage2 import train_stage2
     from proteus_edge.report import progress, write_json
@@ -96,6 +119,9 @@ def main(argv=None) -> int:
                                   {"epochs": args.epochs} | cfg | {"seed": seed}, log=lambda *a: None)
         row = {"variant": name, "seed": seed, "train_s": round(time.time() - t0, 1),
                "best_epoch": rep["best_epoch"]}
+        if args.keep is not None:
+            row["models"] = str(keep_models(args.keep, f"{name}-seed{seed}", args.models, model,
+                                            norm, rep, save_stage2))
         runner = E.Stage2Runner.from_model(model, norm)
         views = tuple(rep["cfg"]["view_offsets"])
         if views not in queries:
@@ -124,11 +150,8 @@ def main(argv=None) -> int:
         for protocol in ("xhz", "closed-loop", "closed-loop-val"):
             for key in rows[0][protocol]:
                 v = np.array([r[protocol][key] for r in rows])
-                entry[f"{protocol}/{key}"] = {"mean": float(v.mean()), "min": float(v.min()),
-                                              "max": float(v.max())}
-        v = np.array([r["ratio_closed_loop_xhz"] for r in rows])
-        entry["ratio_closed_loop_xhz"] = {"mean": float(v.mean()), "min": float(v.min()),
-                                          "max": float(v.max())}
+                entry[f"{protocol}/{key}"] = spread(v)
+        entry["ratio_closed_loop_xhz"] = spread(np.array([r["ratio_closed_loop_xhz"] for r in rows]))
         summary[name] = entry
     print(f"{'variant':16s} {'xhz stage-2':>20s} {'closed-loop stage-2':>22s} "
           f"{'closed-loop p_init':>20s} {'own-track p_init':>20s} {'val closed-loop':>20s} "
@@ -138,6 +161,11 @@ def main(argv=None) -> int:
         print(f"{name:16s} {cell('xhz/stage2_mean'):>20s} {cell('closed-loop/stage2_mean'):>22s} "
               f"{cell('closed-loop/pinit_mean'):>20s} {cell('closed-loop/own_pinit_mean'):>20s} "
               f"{cell('closed-loop-val/stage2_mean'):>20s} {cell('ratio_closed_loop_xhz'):>20s}")
+        med = lambda k: f"{e[k]['median']:.3f}"
+        print(f"{'  median':16s} {med('xhz/stage2_mean'):>20s} "
+              f"{med('closed-loop/stage2_mean'):>22s} {med('closed-loop/pinit_mean'):>20s} "
+              f"{med('closed-loop/own_pinit_mean'):>20s} {med('closed-loop-val/stage2_mean'):>20s} "
+              f"{med('ratio_closed_loop_xhz'):>20s}")
     write_json(args.json, {"data": str(args.data), "models": str(args.models),
                            "epochs": args.epochs, "seeds": args.seeds, "runs": runs,
                            "summary": summary})

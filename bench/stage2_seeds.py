@@ -47,9 +47,11 @@ def spread(v: np.ndarray) -> dict:
             "max": float(v.max())}
 
 
-def keep_models(root: Path, name: str, stage1_dir: Path, model, norm, rep: dict, save_stage2):
+def keep_models(root: Path, name: str, stage1_dir: Path, model, norm, rep: dict) -> Path:
     """A models folder for one trained variant: stage 1 as it is, stage 2 as trained."""
     import shutil
+
+    from proteus_edge.model.stage2 import save_stage2
 
     out = root / name.replace("/", "_").replace(" ", "_")
     out.mkdir(parents=True, exist_ok=True)
@@ -99,7 +101,7 @@ def main(argv=None) -> int:
     from proteus_edge.model import evaluate as E
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.encode import DEFAULT_CACHE
-    from proteus_edge.model.stage2 import read_stage2_config, save_stage2
+    from proteus_edge.model.stage2 import read_stage2_config
     from proteus_edge.model.train import survey_features
     from proteus_edge.model.train_stage2 import train_stage2
     from proteus_edge.report import progress, write_json
@@ -121,7 +123,7 @@ def main(argv=None) -> int:
                "best_epoch": rep["best_epoch"]}
         if args.keep is not None:
             row["models"] = str(keep_models(args.keep, f"{name}-seed{seed}", args.models, model,
-                                            norm, rep, save_stage2))
+                                            norm, rep))
         runner = E.Stage2Runner.from_model(model, norm)
         views = tuple(rep["cfg"]["view_offsets"])
         if views not in queries:

@@ -49,14 +49,12 @@ def spread(v: np.ndarray) -> dict:
 
 def keep_models(root: Path, name: str, stage1_dir: Path, model, norm, rep: dict) -> Path:
     """A models folder for one trained variant: stage 1 as it is, stage 2 as trained."""
-    import shutil
-
     from proteus_edge.model.stage2 import save_stage2
+    from proteus_edge.model.train import copy_stage1
 
     out = root / name.replace("/", "_").replace(" ", "_")
     out.mkdir(parents=True, exist_ok=True)
-    for f in ("stage1.pt", "stage1.json"):
-        shutil.copyfile(stage1_dir / f, out / f)
+    copy_stage1(stage1_dir, out)
     save_stage2(model, out, norm.to_dict(),
                 {"view_offsets": [int(v) for v in rep["cfg"]["view_offsets"]]})
     return out

@@ -4,7 +4,8 @@ Loads both models through the real runtime path (bundle verification, ONNX Runti
 map), localizes the recorded frames the bundle carries (`selftest/` in the manifest: for a
 360° camera survey panoramas, cut into every retrieval view as its frames are; for a
 perspective camera, and in older bundles, single crops) until stage 2 has its history, and
-checks the result and the per-frame latency against the manifest's budget. Exit 0 healthy, 1 unhealthy (the last line says why), 2 bad input."""
+checks the result and the per-frame latency against the manifest's budget. Exit 0 healthy,
+1 unhealthy (the last line says why), 2 bad input."""
 from __future__ import annotations
 
 import math

@@ -67,18 +67,23 @@ def fit_confidence(data, models_dir, cache_dir) -> dict:
     return report
 
 
+def copy_stage1(src_dir, out) -> None:
+    """Share one trained stage 1 between models folders (stage-2 variants, ablations)."""
+    import shutil
+    for name in ("stage1.pt", "stage1.json"):
+        src = Path(src_dir) / name
+        if not src.is_file():
+            raise UserError(f"{src} is missing: --stage1-from needs a trained models folder")
+        shutil.copyfile(src, Path(out) / name)
+
+
 def main(data, out, stage="all", stage1_cfg=None, stage2_cfg=None, weights=None,
          cache_dir=DEFAULT_CACHE, json_path=None, paper_schedule=False, stage1_from=None,
          log=print) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if stage1_from is not None:     # share one stage 1 between stage-2 variants (ablations)
-        import shutil
-        for name in ("stage1.pt", "stage1.json"):
-            src = Path(stage1_from) / name
-            if not src.is_file():
-                raise UserError(f"{src} is missing: --stage1-from needs a trained models folder")
-            shutil.copyfile(src, out / name)
+        copy_stage1(stage1_from, out)
     t0 = time.time()
     ds = load_survey(data)
     table = crop_table(ds)

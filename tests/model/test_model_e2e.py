@@ -155,12 +155,17 @@ def test_eval_bad_input_is_one_clear_error(trained, tmp_path, capsys):
     assert cli(["train", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "M")]) == 2
 
 
+def train_stage2_variant(trained, name: str, *flags: str):
+    """Stage 2 alone, one epoch, on the shared stage 1 of `trained`, with extra train flags."""
+    data, M, cache, out = trained
+    assert cli(["train", "--data", str(data), "--out", str(out / name), "--stage", "2",
+                "--stage1-from", str(M), *flags, "--epochs", "1", "--cache", str(cache)]) == 0
+    return out / name
+
+
 def test_ablation_shares_stage1_and_fills_the_ablation_table(trained):
     data, M, cache, out = trained
-    M_loc = out / "M_loc"
-    assert cli(["train", "--data", str(data), "--out", str(M_loc), "--stage", "2",
-                "--stage1-from", str(M), "--ablate", "loc", "--epochs", "1",
-                "--cache", str(cache)]) == 0
+    M_loc = train_stage2_variant(trained, "M_loc", "--ablate", "loc")
     assert (M_loc / "stage1.pt").read_bytes() == (M / "stage1.pt").read_bytes()
     assert json.loads((M_loc / "stage2.json").read_text())["ablate"] == "loc"
     path = out / "eval-abl.json"
@@ -172,11 +177,8 @@ def test_ablation_shares_stage1_and_fills_the_ablation_table(trained):
 
 
 def test_yaw_encoding_flag_reaches_the_models_folder_and_eval(trained):
-    data, M, cache, out = trained
-    M_sc = out / "M_sincos"
-    assert cli(["train", "--data", str(data), "--out", str(M_sc), "--stage", "2",
-                "--stage1-from", str(M), "--yaw-encoding", "sincos", "--epochs", "1",
-                "--cache", str(cache)]) == 0
+    data, _, cache, out = trained
+    M_sc = train_stage2_variant(trained, "M_sincos", "--yaw-encoding", "sincos")
     assert json.loads((M_sc / "stage2.json").read_text())["yaw_encoding"] == "sincos"
     assert load_stage2(M_sc).yaw_encoding == "sincos"
     path = out / "eval-sincos.json"

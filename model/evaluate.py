@@ -359,12 +359,22 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
     return summary, per
 
 
+def per_query_errors(per: dict) -> dict:
+    """The main report's queries, one entry each (sequence, order along it, deck) with every
+    error in metres: what a paired comparison across protocols or systems needs
+    (model.targets' intervals), and what a plot of one walk needs."""
+    return {"seq": [str(s) for s in per["seq"]], "order": [int(o) for o in per["order"]],
+            "deck": [str(d) for d in per["deck"]],
+            "errors_m": {k: [round(float(e), 4) for e in v] for k, v in per["err"].items()}}
+
+
 def evaluate_many(data, models_dirs: list, protocol: str, cache_dir=DEFAULT_CACHE,
                   views=None) -> dict:
     """The first models folder is the main result; the others (e.g. ablations, other
     backbones) add rows to the paper-layout tables. `views` as for `evaluate`."""
     reports = [evaluate(data, m, protocol, cache_dir, views=views) for m in models_dirs]
     main = {k: v for k, v in reports[0].items() if k != "_per_query"}
+    main["per_query"] = per_query_errors(reports[0]["_per_query"])
     rows = [(r["backbone"] + (f"/{r['aggregator']}" if r["aggregator"] != "gem" else ""),
              r["mode"], r["decks"]) for r in reports if not r["ablate"]]
     names = {None: "Full model", "geo": "w/o Geo", "loc": "w/o Loc", "azi": "w/o Azi"}

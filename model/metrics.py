@@ -6,6 +6,8 @@ the same code.
 - Errors (m): stage 1 (retrieved coordinates as the estimate), stage 2, and the baselines
   (constant-velocity extrapolation, similarity-weighted centroid p_init), each as mean and
   90 % quantile, per deck and averaged over decks.
+- Intervals: a block bootstrap over the queries (blocks of consecutive frames of one walk,
+  resampled within each deck), for any statistic of one selection (model/targets.py).
 """
 from __future__ import annotations
 
@@ -124,6 +126,56 @@ def reliability(confidence: np.ndarray, correct: np.ndarray, bins: int = 10) -> 
                      "confidence": c, "accuracy": a})
         ece += sel.mean() * abs(c - a)
     return {"bins": rows, "ece": float(ece)}
+
+
+def deck_blocks(deck: np.ndarray, seq: np.ndarray, order: np.ndarray, block: int = 10
+                ) -> dict[str, list[np.ndarray]]:
+    """Per deck, the query indices cut into blocks of `block` consecutive frames of one
+    sequence: the units a block bootstrap draws, since errors along a walk are correlated
+    (a retrieval burst spans several frames) and single frames are not independent."""
+    deck, seq, order = np.asarray(deck), np.asarray(seq), np.asarray(order)
+    out = {}
+    for name in sorted(set(deck.tolist())):
+        blocks = []
+        for s in sorted(set(seq[deck == name].tolist())):
+            idx = np.flatnonzero((deck == name) & (seq == s))
+            idx = idx[np.argsort(order[idx], kind="stable")]
+            blocks += [idx[i:i + block] for i in range(0, len(idx), max(1, block))]
+        out[name] = blocks
+    return out
+
+
+def bootstrap_interval(stat, deck, seq, order, level: float = 0.9, n_boot: int = 2000,
+                       block: int = 10, seed: int = 0) -> tuple[float, float]:
+    """Block-bootstrap interval of `stat(selection)`, where a selection is a list of index
+    arrays, one per deck (resampled within each deck, so every deck keeps its share of a
+    mean over decks). Statistics computed on one selection are paired: a ratio or difference
+    of two errors of the same queries. Seeded, so a report gives the same interval twice."""
+    blocks = deck_blocks(deck, seq, order, block)
+    rng = np.random.default_rng(seed)
+    values = []
+    for _ in range(n_boot):
+        sel = []
+        for bl in blocks.values():
+            n = sum(len(b) for b in bl)
+            picked, size = [], 0
+            while size < n:
+                b = bl[rng.integers(len(bl))]
+                picked.append(b)
+                size += len(b)
+            sel.append(np.concatenate(picked)[:n])
+        values.append(stat(sel))
+    values = np.asarray(values, np.float64)
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return float("nan"), float("nan")
+    tail = (1.0 - level) / 2.0
+    return float(np.quantile(values, tail)), float(np.quantile(values, 1.0 - tail))
+
+
+def mean_over_decks(err: np.ndarray, selection: list[np.ndarray]) -> float:
+    """The reports' headline figure on one selection: the mean of the per-deck means."""
+    return float(np.mean([np.asarray(err)[s].mean() for s in selection if len(s)]))
 
 
 # ---------------------------------------------------------------- tables (paper layout)

@@ -141,7 +141,13 @@ def write_report(out: Path, vessel: Path, times: dict, skipped: list, wall_s: fl
               "frames_received": serial_rx.get("frames_received"),
               "pose_frames_received": (serial_rx.get("by_type") or {}).get("pose"),
               "crc_errors": serial_rx.get("crc_errors")}
-    report = {"eval": evals, "latency": latency, "serial": serial,
+    from proteus_edge.model import targets
+
+    target_rows = targets.check(evals)
+    # the eval files keep their per-query errors; the summary does not repeat them
+    report = {"eval": {p: e and {k: v for k, v in e.items() if k != "per_query"}
+                       for p, e in evals.items()},
+              "targets": target_rows, "latency": latency, "serial": serial,
               "replay": {"processed": run.get("processed"), "accuracy": run.get("accuracy"),
                          "deck_accuracy": run.get("deck_accuracy"), "status": run.get("status"),
                          "dropped_stale": run.get("dropped_stale")},
@@ -166,6 +172,13 @@ def write_report(out: Path, vessel: Path, times: dict, skipped: list, wall_s: fl
     for protocol, e in evals.items():
         if e:
             lines += [f"## Accuracy, `{protocol}` protocol (metres, recalls %)", "", _table(e), ""]
+    if target_rows:
+        lines += ["## Accuracy targets", "",
+                  "The models' targets on this run. The interval resamples the test walk "
+                  "(blocks of 10 frames within each deck, paired across protocols and systems): "
+                  "where it spans the limit, this walk cannot tell a miss from noise. It does "
+                  "not include the spread over training seeds (`bench/stage2_seeds.py`).", "",
+                  targets.markdown(target_rows), ""]
     if run:
         acc = run.get("accuracy") or {}
         lines += ["## Edge replay at 5 Hz (int8 bundle, closed loop, from the run log)", "",

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -47,6 +48,14 @@ def test_demo_tiny_end_to_end_then_cached(tmp_path):
                                      for p in report["figures"])
     md = (out / "report.md").read_text()
     assert "## Accuracy, `xhz` protocol" in md and "## Latency" in md
+    # the models' targets, checked on this run, with intervals from the per-query errors
+    rows = {r["target"]: r for r in report["targets"]}
+    ratio = rows["closed-loop stage-2 mean / xhz stage-2 mean"]
+    assert np.isfinite(ratio["interval"]).all() and ratio["interval"][0] <= ratio["interval"][1]
+    assert ratio["value"] == pytest.approx(
+        report["eval"]["closed-loop"]["mean_over_decks"]["stage2_mean"]
+        / report["eval"]["xhz"]["mean_over_decks"]["stage2_mean"])
+    assert "## Accuracy targets" in md and "per_query" not in report["eval"]["xhz"]
     assert (out / "robot/opt/proteus-edge/current/manifest.json").is_file()
     assert (out / "replay.mcap").is_file() and (out / "bundle/manifest.json").is_file()
 

@@ -126,6 +126,14 @@ def test_eval_protocols(trained, protocol):
         own = ("own_extrap_mean", "own_pinit_mean", "own_ref_mean", "own_pinit_p90")
         assert all(np.isfinite(r["mean_over_decks"][k]) for k in own)
     assert "| efficientnet_lite0 | tra |" in r["markdown"]
+    # the per-query errors are the summary's own: per deck, their mean is the deck's mean
+    pq = r["per_query"]
+    deck = np.array(pq["deck"])
+    assert len(pq["seq"]) == len(pq["order"]) == len(deck) == sum(e["n"] for e in r["decks"].values())
+    for name in ("stage1", "stage2", "extrap", "pinit"):
+        err = np.array(pq["errors_m"][name])
+        for d, e in r["decks"].items():
+            assert err[deck == d].mean() == pytest.approx(e[f"{name}_mean"], abs=1e-3)
 
 
 def test_an_inspection_run_is_walked_as_one_sequence_across_its_scenes(tiny_xhz):

@@ -83,3 +83,35 @@ def test_best_per_group_finds_every_decks_best_row():
         m = np.flatnonzero(group == g)
         assert np.array_equal(rows[:, j], m[np.argmax(cos[:, m], axis=1)])
         assert np.allclose(sims[:, j], cos[:, m].max(axis=1), atol=1e-6)
+
+
+def test_block_bootstrap_keeps_decks_and_blocks_and_narrows_with_more_walk():
+    deck = np.array(["L0"] * 30 + ["L1"] * 20)
+    seq = np.array(["a"] * 15 + ["b"] * 15 + ["c"] * 20)
+    order = np.concatenate([np.arange(15)[::-1], np.arange(15), np.arange(20)])
+    blocks = metrics.deck_blocks(deck, seq, order, block=10)
+    # blocks never cross a sequence and follow the walk's order
+    assert [len(b) for b in blocks["L0"]] == [10, 5, 10, 5] and len(blocks["L1"]) == 2
+    assert list(order[blocks["L0"][0]]) == list(range(10))
+    seen = []
+
+    def stat(sel):
+        seen.append([len(s) for s in sel])
+        return float(np.concatenate(sel).mean())
+    metrics.bootstrap_interval(stat, deck, seq, order, n_boot=50)
+    assert all(sizes == [30, 20] for sizes in seen)     # every deck keeps its size
+    # i.i.d. errors: the interval holds the mean, repeats with its seed, and halves when the
+    # walk is four times as long
+    rng = np.random.default_rng(1)
+
+    def interval(n):
+        err = rng.exponential(0.5, n)
+        d, s, o = np.array(["L0"] * n), np.array(["w"] * n), np.arange(n)
+        iv = metrics.bootstrap_interval(lambda sel: metrics.mean_over_decks(err, sel), d, s, o,
+                                        n_boot=400, block=5)
+        again = metrics.bootstrap_interval(lambda sel: metrics.mean_over_decks(err, sel), d, s,
+                                           o, n_boot=400, block=5)
+        assert iv == again and iv[0] < err.mean() < iv[1]
+        return iv[1] - iv[0]
+    short, long_ = interval(200), interval(800)
+    assert 0.35 < long_ / short < 0.7

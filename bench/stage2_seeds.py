@@ -15,6 +15,9 @@ features through the frozen-activation cache). Closed loop is scored on the test
 `closed-loop-val`, on the val split (where defaults are chosen). The last column is the
 closed-loop over xhz ratio of stage 2 (#3's target: at most 1.25). The JSON summary gives mean,
 median, min and max over the seeds: one seed that lands far off moves the mean of a few seeds.
+`paired_with_first` compares each variant with the first one seed by seed (mean difference, and
+on how many seeds it is lower) and counts the seeds whose closed loop is below the tracker's
+reference walked alone.
 `--keep DIR` writes each trained variant and seed as a models folder (DIR/NAME-seedK, stage 1
 copied from --models, no confidence model) that `proteus-edge eval` and scratch probes can load
 without training again."""
@@ -57,6 +60,30 @@ def keep_models(root: Path, name: str, stage1_dir: Path, model, norm, rep: dict)
     copy_stage1(stage1_dir, out)
     save_stage2(model, out, norm.to_dict(),
                 {"view_offsets": [int(v) for v in rep["cfg"]["view_offsets"]]})
+    return out
+
+
+PAIRED = {"xhz": ("xhz", "stage2_mean"), "closed-loop": ("closed-loop", "stage2_mean"),
+          "closed-loop-val": ("closed-loop-val", "stage2_mean")}
+
+
+def paired_with_first(runs: list[dict], names: list[str]) -> dict:
+    """Each variant against the first, seed by seed (the same seed initializes and draws the
+    same way): mean difference and on how many seeds it is lower, per figure. Also, per
+    variant, on how many seeds stage 2's closed loop is below the tracker's reference."""
+    by = {(r["variant"], r["seed"]): r for r in runs}
+    seeds = sorted({r["seed"] for r in runs})
+    out = {}
+    for name in names:
+        closed = [by[(name, k)]["closed-loop"] for k in seeds]
+        entry = {"below_reference": sum(c["stage2_mean"] < c["own_ref_mean"] for c in closed
+                                        if "own_ref_mean" in c)}
+        if name != names[0]:
+            for label, (protocol, key) in PAIRED.items():
+                d = np.array([by[(name, k)][protocol][key] - by[(names[0], k)][protocol][key]
+                              for k in seeds])
+                entry[label] = {"mean_diff": float(d.mean()), "lower_on": int((d < 0).sum())}
+        out[name] = entry
     return out
 
 
@@ -166,9 +193,21 @@ def main(argv=None) -> int:
               f"{med('closed-loop/stage2_mean'):>22s} {med('closed-loop/pinit_mean'):>20s} "
               f"{med('closed-loop/own_pinit_mean'):>20s} {med('closed-loop-val/stage2_mean'):>20s} "
               f"{med('ratio_closed_loop_xhz'):>20s}")
+    names = [name for name, _ in variants]
+    paired = paired_with_first(runs, names)
+    n = args.seeds
+    for name in names:
+        e = paired[name]
+        line = (f"{name:16s} closed loop below the tracker's reference on "
+                f"{e['below_reference']} of {n} seeds")
+        if name != names[0]:
+            line += "; against " + names[0] + ", seed by seed: " + ", ".join(
+                f"{label} {e[label]['mean_diff']:+.3f} m (lower on {e[label]['lower_on']} of {n})"
+                for label in PAIRED)
+        print(line)
     write_json(args.json, {"data": str(args.data), "models": str(args.models),
                            "epochs": args.epochs, "seeds": args.seeds, "runs": runs,
-                           "summary": summary})
+                           "summary": summary, "paired_with_first": paired})
     return 0
 
 

@@ -129,7 +129,8 @@ def test_eval_protocols(trained, protocol):
     # the per-query errors are the summary's own: per deck, their mean is the deck's mean
     pq = r["per_query"]
     deck = np.array(pq["deck"])
-    assert len(pq["seq"]) == len(pq["order"]) == len(deck) == sum(e["n"] for e in r["decks"].values())
+    n_queries = sum(e["n"] for e in r["decks"].values())
+    assert len(pq["seq"]) == len(pq["order"]) == len(deck) == n_queries
     for name in ("stage1", "stage2", "extrap", "pinit"):
         err = np.array(pq["errors_m"][name])
         for d, e in r["decks"].items():

@@ -78,4 +78,5 @@ def test_reports_without_per_query_errors_give_no_interval():
     rows = targets.check({"xhz": xhz})
     assert rows and all(r["interval"] is None and r["decided"] is None for r in rows)
     assert "| – |" in targets.markdown(rows)
-    assert metrics.mean_over_decks(np.arange(4.0), [np.array([0, 1]), np.array([3])]) == 1.75   # (0.5 + 3) / 2
+    # the mean of the per-deck means: (0.5 + 3) / 2
+    assert metrics.mean_over_decks(np.arange(4.0), [np.array([0, 1]), np.array([3])]) == 1.75

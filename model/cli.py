@@ -30,6 +30,9 @@ def register(sub) -> None:
     p.add_argument("--r1-source", choices=("tuple", "retrieval", "mixed", "tracker"),
                    help="stage-2 training r1: the paper's 4-frame tuple, real stage-1 top-K "
                         "(default), both, or the tracker's pick (best top-K on the deck)")
+    p.add_argument("--r1-lookalike", type=float, metavar="SHARE",
+                   help="share of stage-2 training r1s replaced by a look-alike 1-12 m away on "
+                        "the query's deck, as stage 1's wrong top-1s (default 0: off)")
     p.add_argument("--history", choices=("noise", "rollout"),
                    help="stage-2 training history errors: synthetic noise only, or also the "
                         "model's own closed-loop errors on the train split (DAgger-style, "
@@ -88,6 +91,7 @@ def _train(args: argparse.Namespace) -> int:
     for key, val in (("epochs", args.epochs), ("lr", args.lr), ("r1_source", args.r1_source),
                      ("history_noise", args.history_noise), ("history", args.history),
                      ("view_offsets", args.views), ("yaw_encoding", args.yaw_encoding),
+                     ("r1_lookalike", args.r1_lookalike),
                      ("tuples_per_epoch", None if args.tuples_per_epoch is None
                       else (args.tuples_per_epoch or None))):
         if val is not None:

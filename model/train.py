@@ -112,8 +112,9 @@ def main(data, out, stage="all", stage1_cfg=None, stage2_cfg=None, weights=None,
         model2, r2 = train_stage2(table, desc, feats, norm, cfg2, log)
         save_stage2(model2, out, norm.to_dict(),
                     {"view_offsets": [int(v) for v in r2["cfg"]["view_offsets"]],
-                     "train": {k: r2["cfg"][k] for k in ("r1_source", "history_noise", "epochs",
-                                                         "lr", "batch")}})
+                     "train": {k: r2["cfg"][k] for k in ("r1_source", "r1_lookalike",
+                                                         "history_noise", "epochs", "lr",
+                                                         "batch")}})
         report["stage2"] = r2
         report["confidence"] = fit_confidence(data, out, cache_dir)
     report["total_s"] = round(time.time() - t0, 1)

@@ -72,6 +72,11 @@ STAGE2_DEFAULTS = {
     # sincos: xhz 0.432 vs 0.439 m, closed loop 0.614 vs 0.630 m, val closed loop 0.662 vs
     # 0.669 m. (On the survey the crops' yaws are six fixed values, which both encode apart.)
     "yaw_encoding": "degrees",
+    # look-alike r1 (beyond paper, off by default): a share of the retrieval r1s is replaced by
+    # the most similar train crop on the query's deck `lookalike_m` metres away, as stage 1's
+    # wrong top-1s are at test time (0.5-12 m along the deck); in training r1 is nearly always
+    # right (the query's own walk is in the database). Measured in model/README.md.
+    "r1_lookalike": 0.0, "lookalike_m": [1.0, 12.0],
 }
 PAPER_SCHEDULE = {"epochs": 300, "lr": 2e-5, "warmup_frac": 0.1, "tuples_per_epoch": None}
 
@@ -109,6 +114,14 @@ class TupleSampler:
         if cfg["r1_source"] in ("retrieval", "mixed", "tracker"):
             db = np.flatnonzero(table.split == "train")
             self.topk = retrieval_topk(desc, self.q, db, cfg["topk"])
+        self.lookalike = None           # per query: its look-alike row, -1 where none
+        if cfg["r1_lookalike"] > 0:
+            db = np.flatnonzero(table.split == "train")
+            wide = retrieval_topk(desc, self.q, db, min(60, len(db) - 1))
+            d = np.linalg.norm(table.xy[wide] - table.xy[self.q][:, None], axis=-1)
+            lo, hi = cfg["lookalike_m"]
+            ok = (table.deck[wide] == table.deck[self.q][:, None]) & (d >= lo) & (d <= hi)
+            self.lookalike = np.where(ok.any(1), wide[np.arange(len(self.q)), ok.argmax(1)], -1)
         if cfg["r1_source"] == "tracker":
             # the tracker's pick: the best reference on the (held) deck, else the top-1
             on = table.deck[self.topk] == table.deck[self.q][:, None]
@@ -133,6 +146,10 @@ class TupleSampler:
         retr = self.topk[sel, pick]
         if src == "mixed":
             return np.where(rng.random(len(sel)) < 0.5, tuple_r1, retr)
+        if self.lookalike is not None:  # drawn only when on: the default stream is unchanged
+            la = self.lookalike[sel]
+            use = (rng.random(len(sel)) < self.cfg["r1_lookalike"]) & (la >= 0)
+            retr = np.where(use, la, retr)
         return retr
 
 

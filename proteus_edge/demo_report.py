@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from proteus_edge.model import targets
 from proteus_edge.report import write_json
 
 DECKS = ("L0", "L1", "L2", "L3")
@@ -141,8 +142,6 @@ def write_report(out: Path, vessel: Path, times: dict, skipped: list, wall_s: fl
               "frames_received": serial_rx.get("frames_received"),
               "pose_frames_received": (serial_rx.get("by_type") or {}).get("pose"),
               "crc_errors": serial_rx.get("crc_errors")}
-    from proteus_edge.model import targets
-
     target_rows = targets.check(evals)
     # the eval files keep their per-query errors; the summary does not repeat them
     report = {"eval": {p: e and {k: v for k, v in e.items() if k != "per_query"}

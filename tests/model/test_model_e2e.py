@@ -194,3 +194,12 @@ def test_yaw_encoding_flag_reaches_the_models_folder_and_eval(trained):
     assert cli(["eval", "--data", str(data), "--models", str(M_sc), "--cache", str(cache),
                 "--json", str(path)]) == 0
     assert np.isfinite(json.loads(path.read_text())["mean_over_decks"]["stage2_mean"])
+
+
+def test_lookalike_flag_reaches_training_and_the_models_folder(trained):
+    M_la = train_stage2_variant(trained, "M_lookalike", "--r1-lookalike", "0.5")
+    assert json.loads((M_la / "stage2.json").read_text())["train"]["r1_lookalike"] == 0.5
+    report = json.loads((M_la / "train_report.json").read_text())
+    assert report["stage2"]["cfg"]["r1_lookalike"] == 0.5
+    M_off = train_stage2_variant(trained, "M_default")
+    assert json.loads((M_off / "stage2.json").read_text())["train"]["r1_lookalike"] == 0.0

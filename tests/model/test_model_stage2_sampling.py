@@ -77,3 +77,34 @@ def test_rollout_errors_walk_each_scene_and_yaw_without_the_query_itself():
     est_first = table.xy[first] + err[first]
     assert all(np.isclose(np.linalg.norm(table.xy - e, axis=1), 0, atol=1e-6).any()
                for e in est_first)
+
+
+def test_lookalike_r1_is_a_same_deck_place_metres_away_and_off_by_default():
+    table = walk_table(frames=40)
+    rng = np.random.default_rng(0)
+    desc = rng.normal(size=(len(table), 8))
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    base = TupleSampler(table, desc, None, dict(STAGE2_DEFAULTS))
+    assert base.lookalike is None                     # off: no look-alike, no extra draws
+    cfg = STAGE2_DEFAULTS | {"r1_lookalike": 1.0, "lookalike_m": [1.0, 6.0]}
+    sampler = TupleSampler(table, desc, None, cfg)
+    has = sampler.lookalike >= 0
+    assert has.mean() > 0.9
+    la = sampler.lookalike[has]
+    d = np.linalg.norm(table.xy[la] - table.xy[sampler.q[has]], axis=1)
+    assert (table.deck[la] == table.deck[sampler.q[has]]).all() and (d >= 1.0).all() \
+        and (d <= 6.0).all()
+    # share 1: every query with a look-alike gets it as r1; the others keep a retrieval
+    r1 = sampler.r1(np.random.default_rng(3), np.arange(len(sampler)))
+    assert (r1[has] == la).all() and np.isin(r1[~has], sampler.topk).all()
+    # share 0.3: the same draws as share 0 up to the look-alike's, then about 30 % of the picks
+    # become the look-alike and the rest stay the retrieval's
+    sel = np.tile(np.flatnonzero(has), 20)
+    sampler.cfg = cfg | {"r1_lookalike": 0.0}
+    retr = sampler.r1(np.random.default_rng(4), sel)
+    sampler.cfg = cfg | {"r1_lookalike": 0.3}
+    mixed = sampler.r1(np.random.default_rng(4), sel)
+    changed = mixed != retr
+    assert (mixed[changed] == sampler.lookalike[sel][changed]).all()
+    differs = retr != sampler.lookalike[sel]          # where a swap can show at all
+    assert 0.25 < changed[differs].mean() < 0.35

@@ -1,15 +1,18 @@
-"""Stage-2 training inputs beyond the paper: the tracker-like r1, the model's own closed-loop
-history errors (rollout) and the synthetic history noise."""
+"""Stage-2 training inputs beyond the paper: the tracker-like r1, look-alike r1s, the model's
+own closed-loop history errors (rollout) and the synthetic history noise."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from proteus_edge.calib.ship import CoordNorm
+from proteus_edge.errors import UserError
 from proteus_edge.model.data import CropTable
 from proteus_edge.model.evaluate import rollout_errors
 from proteus_edge.model.stage2 import Stage2Model
-from proteus_edge.model.train_stage2 import STAGE2_DEFAULTS, TupleSampler, make_batch
+from proteus_edge.model.train_stage2 import (STAGE2_DEFAULTS, TupleSampler, make_batch,
+                                              train_stage2)
 
 F = 16
 
@@ -108,3 +111,12 @@ def test_lookalike_r1_is_a_same_deck_place_metres_away_and_off_by_default():
     assert (mixed[changed] == sampler.lookalike[sel][changed]).all()
     differs = retr != sampler.lookalike[sel]          # where a swap can show at all
     assert 0.25 < changed[differs].mean() < 0.35
+
+
+@pytest.mark.parametrize("cfg", [{"r1_lookalike": 1.5}, {"r1_lookalike": -0.1},
+                                 {"r1_lookalike": 0.2, "r1_source": "tracker"}])
+def test_a_lookalike_share_out_of_range_or_without_retrieval_r1_is_refused(cfg):
+    table = walk_table()
+    feats = np.zeros((len(table), F), np.float32)
+    with pytest.raises(UserError, match="--r1-lookalike"):
+        train_stage2(table, np.eye(len(table)), feats, CoordNorm.fit(table.xy), cfg)

@@ -198,11 +198,13 @@ def predict(model, table, feats, norm, q, r1, r2, r3, batch=256) -> np.ndarray:
 def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: CoordNorm,
                  cfg: dict, log=print) -> tuple[Stage2Model, dict]:
     cfg = STAGE2_DEFAULTS | {k: v for k, v in cfg.items() if v is not None or k in ("ablate", "tuples_per_epoch")}
-    if cfg["r1_lookalike"] and (cfg["r1_source"] != "retrieval" or
-                                not 0.0 <= cfg["r1_lookalike"] <= 1.0):
+    if cfg["r1_lookalike"]:
         from proteus_edge.errors import UserError
-        raise UserError(f"--r1-lookalike {cfg['r1_lookalike']}: give a share in [0, 1], with the "
-                        f"retrieval r1 source (not {cfg['r1_source']!r})")
+        if not 0.0 <= cfg["r1_lookalike"] <= 1.0:
+            raise UserError(f"--r1-lookalike {cfg['r1_lookalike']}: give a share in [0, 1]")
+        if cfg["r1_source"] != "retrieval":
+            raise UserError(f"--r1-lookalike replaces retrieval r1s: it needs --r1-source "
+                            f"retrieval, not {cfg['r1_source']}")
     rng = np.random.default_rng(cfg["seed"])
     torch.manual_seed(cfg["seed"])
     unit_m = norm.scale / 2.0 if cfg["lengths_in"] == "metres" else 1.0

@@ -113,10 +113,11 @@ def test_lookalike_r1_is_a_same_deck_place_metres_away_and_off_by_default():
     assert 0.25 < changed[differs].mean() < 0.35
 
 
-@pytest.mark.parametrize("cfg", [{"r1_lookalike": 1.5}, {"r1_lookalike": -0.1},
-                                 {"r1_lookalike": 0.2, "r1_source": "tracker"}])
-def test_a_lookalike_share_out_of_range_or_without_retrieval_r1_is_refused(cfg):
+@pytest.mark.parametrize("cfg, message", [
+    ({"r1_lookalike": 1.5}, "share in \\[0, 1\\]"), ({"r1_lookalike": -0.1}, "share in"),
+    ({"r1_lookalike": 0.2, "r1_source": "tracker"}, "needs --r1-source retrieval, not tracker")])
+def test_a_lookalike_share_out_of_range_or_without_retrieval_r1_is_refused(cfg, message):
     table = walk_table()
     feats = np.zeros((len(table), F), np.float32)
-    with pytest.raises(UserError, match="--r1-lookalike"):
+    with pytest.raises(UserError, match=message):
         train_stage2(table, np.eye(len(table)), feats, CoordNorm.fit(table.xy), cfg)

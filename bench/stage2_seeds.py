@@ -63,8 +63,7 @@ def keep_models(root: Path, name: str, stage1_dir: Path, model, norm, rep: dict)
     return out
 
 
-PAIRED = {"xhz": ("xhz", "stage2_mean"), "closed-loop": ("closed-loop", "stage2_mean"),
-          "closed-loop-val": ("closed-loop-val", "stage2_mean")}
+PAIRED = ("xhz", "closed-loop", "closed-loop-val")     # stage 2's mean under each
 
 
 def paired_with_first(runs: list[dict], names: list[str]) -> dict:
@@ -79,10 +78,10 @@ def paired_with_first(runs: list[dict], names: list[str]) -> dict:
         entry = {"below_reference": sum(c["stage2_mean"] < c["own_ref_mean"] for c in closed
                                         if "own_ref_mean" in c)}
         if name != names[0]:
-            for label, (protocol, key) in PAIRED.items():
-                d = np.array([by[(name, k)][protocol][key] - by[(names[0], k)][protocol][key]
-                              for k in seeds])
-                entry[label] = {"mean_diff": float(d.mean()), "lower_on": int((d < 0).sum())}
+            for protocol in PAIRED:
+                d = np.array([by[(name, k)][protocol]["stage2_mean"]
+                              - by[(names[0], k)][protocol]["stage2_mean"] for k in seeds])
+                entry[protocol] = {"mean_diff": float(d.mean()), "lower_on": int((d < 0).sum())}
         out[name] = entry
     return out
 

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from proteus_edge.calib.ship import CoordNorm
+from proteus_edge.errors import UserError
 from proteus_edge.model.data import CropTable
 from proteus_edge.model.metrics import retrieve
 from proteus_edge.model.stage2 import Stage2Model, stage2_loss
@@ -78,6 +79,7 @@ STAGE2_DEFAULTS = {
     # right (the query's own walk is in the database). Measured in model/README.md.
     "r1_lookalike": 0.0, "lookalike_m": [1.0, 12.0],
 }
+LOOKALIKE_SEARCH = 60      # a look-alike r1 is sought among a query's best this many crops
 PAPER_SCHEDULE = {"epochs": 300, "lr": 2e-5, "warmup_frac": 0.1, "tuples_per_epoch": None}
 
 
@@ -111,21 +113,30 @@ class TupleSampler:
         self.q = np.flatnonzero(ok)
         self.r2, self.r3, self.r_t3 = p1[self.q], p2[self.q], p3[self.q]
         self.topk = None
+        db = np.flatnonzero(table.split == "train")     # the database r1s are retrieved from
         if cfg["r1_source"] in ("retrieval", "mixed", "tracker"):
-            db = np.flatnonzero(table.split == "train")
             self.topk = retrieval_topk(desc, self.q, db, cfg["topk"])
-        self.lookalike = None           # per query: its look-alike row, -1 where none
-        if cfg["r1_lookalike"] > 0:
-            db = np.flatnonzero(table.split == "train")
-            wide = retrieval_topk(desc, self.q, db, min(60, len(db) - 1))
-            d = np.linalg.norm(table.xy[wide] - table.xy[self.q][:, None], axis=-1)
-            lo, hi = cfg["lookalike_m"]
-            ok = (table.deck[wide] == table.deck[self.q][:, None]) & (d >= lo) & (d <= hi)
-            self.lookalike = np.where(ok.any(1), wide[np.arange(len(self.q)), ok.argmax(1)], -1)
+        # per query: its look-alike row, -1 where none (None: the option is off)
+        self.lookalike = self._lookalikes(desc, db) if cfg["r1_lookalike"] else None
         if cfg["r1_source"] == "tracker":
             # the tracker's pick: the best reference on the (held) deck, else the top-1
             on = table.deck[self.topk] == table.deck[self.q][:, None]
             self.on_deck = self.topk[np.arange(len(self.q)), np.where(on.any(1), on.argmax(1), 0)]
+
+    def _lookalikes(self, desc: np.ndarray, db: np.ndarray) -> np.ndarray:
+        """The most similar database crop on each query's deck `lookalike_m` away, searched
+        among its LOOKALIKE_SEARCH best."""
+        cfg, table = self.cfg, self.table
+        if not 0.0 <= cfg["r1_lookalike"] <= 1.0:
+            raise UserError(f"--r1-lookalike {cfg['r1_lookalike']}: give a share in [0, 1]")
+        if cfg["r1_source"] != "retrieval":     # r1() returns before the swap for the others
+            raise UserError(f"--r1-lookalike replaces retrieval r1s: it needs --r1-source "
+                            f"retrieval, not {cfg['r1_source']}")
+        wide = retrieval_topk(desc, self.q, db, min(LOOKALIKE_SEARCH, len(db) - 1))
+        d = np.linalg.norm(table.xy[wide] - table.xy[self.q][:, None], axis=-1)
+        lo, hi = cfg["lookalike_m"]
+        ok = (table.deck[wide] == table.deck[self.q][:, None]) & (d >= lo) & (d <= hi)
+        return np.where(ok.any(1), wide[np.arange(len(self.q)), ok.argmax(1)], -1)
 
     def __len__(self) -> int:
         return len(self.q)
@@ -198,13 +209,6 @@ def predict(model, table, feats, norm, q, r1, r2, r3, batch=256) -> np.ndarray:
 def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: CoordNorm,
                  cfg: dict, log=print) -> tuple[Stage2Model, dict]:
     cfg = STAGE2_DEFAULTS | {k: v for k, v in cfg.items() if v is not None or k in ("ablate", "tuples_per_epoch")}
-    if cfg["r1_lookalike"]:
-        from proteus_edge.errors import UserError
-        if not 0.0 <= cfg["r1_lookalike"] <= 1.0:
-            raise UserError(f"--r1-lookalike {cfg['r1_lookalike']}: give a share in [0, 1]")
-        if cfg["r1_source"] != "retrieval":
-            raise UserError(f"--r1-lookalike replaces retrieval r1s: it needs --r1-source "
-                            f"retrieval, not {cfg['r1_source']}")
     rng = np.random.default_rng(cfg["seed"])
     torch.manual_seed(cfg["seed"])
     unit_m = norm.scale / 2.0 if cfg["lengths_in"] == "metres" else 1.0
@@ -214,7 +218,6 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
     crop_desc, desc = desc, place_descriptors(desc, table.partners(views))   # retrieval
     sampler = TupleSampler(table, desc, norm, cfg)
     if not len(sampler):
-        from proteus_edge.errors import UserError
         raise UserError("no stage-2 training tuples: each scene needs at least 4 train frames")
     val = val_tuples(table, desc)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])

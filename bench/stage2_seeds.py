@@ -12,12 +12,15 @@ retrieval views: each variant is trained and scored with its own). A "tracker" k
 edge.tracker.TrackerConfig overrides for the closed-loop walks instead, e.g.
 `gate={"tracker": {"ref_gate_m": 1.0}}`. The stage-1 model of --models is used as it is (its
 features through the frozen-activation cache). Closed loop is scored on the test split and, as
-`closed-loop-val`, on the val split (where defaults are chosen). The last column is the
+`closed-loop-val`, on the val split (where defaults are chosen), each also split into the
+frames the survey mapped and the others (`stage2_on_map`, `stage2_off_map`: the eval's
+`coverage`; a third of the demo's val frames lie off the map and carry most of its error,
+against 16 of 208 test frames). The last column is the
 closed-loop over xhz ratio of stage 2 (#3's target: at most 1.25). The JSON summary gives mean,
 median, min and max over the seeds: one seed that lands far off moves the mean of a few seeds.
 `paired_with_first` compares each variant with the first one seed by seed (mean difference, and
-on how many seeds it is lower) and counts the seeds whose closed loop is below the tracker's
-reference walked alone.
+on how many seeds it is lower; val on the map too) and counts the seeds whose closed loop is
+below the tracker's reference walked alone.
 `--keep DIR` writes each trained variant and seed as a models folder (DIR/NAME-seedK, stage 1
 copied from --models, no confidence model) that `proteus-edge eval` and scratch probes can load
 without training again."""
@@ -63,7 +66,11 @@ def keep_models(root: Path, name: str, stage1_dir: Path, model, norm, rep: dict)
     return out
 
 
-PAIRED = ("xhz", "closed-loop", "closed-loop-val")     # stage 2's mean under each
+# (label, protocol, figure): stage 2's mean under each protocol, and on the val frames the
+# survey mapped (the val split's off-map stretches carry most of its closed-loop error)
+PAIRED = (("xhz", "xhz", "stage2_mean"), ("closed-loop", "closed-loop", "stage2_mean"),
+          ("closed-loop-val", "closed-loop-val", "stage2_mean"),
+          ("closed-loop-val-on-map", "closed-loop-val", "stage2_on_map"))
 
 
 def paired_with_first(runs: list[dict], names: list[str]) -> dict:
@@ -78,12 +85,20 @@ def paired_with_first(runs: list[dict], names: list[str]) -> dict:
         entry = {"below_reference": sum(c["stage2_mean"] < c["own_ref_mean"] for c in closed
                                         if "own_ref_mean" in c)}
         if name != names[0]:
-            for protocol in PAIRED:
-                d = np.array([by[(name, k)][protocol]["stage2_mean"]
-                              - by[(names[0], k)][protocol]["stage2_mean"] for k in seeds])
-                entry[protocol] = {"mean_diff": float(d.mean()), "lower_on": int((d < 0).sum())}
+            for label, protocol, figure in PAIRED:
+                d = np.array([by[(name, k)][protocol].get(figure, np.nan)
+                              - by[(names[0], k)][protocol].get(figure, np.nan) for k in seeds])
+                entry[label] = {"mean_diff": float(d.mean()), "lower_on": int((d < 0).sum())}
         out[name] = entry
     return out
+
+
+def on_off_map(summary: dict) -> dict:
+    """Stage 2's mean error over the frames the survey mapped and over the others."""
+    c = summary["coverage"]
+    both = {"stage2_on_map": c["on_map_mean"]["stage2"],
+            "stage2_off_map": c["off_map_mean"]["stage2"]}
+    return {k: v for k, v in both.items() if v is not None}     # None: no such frame
 
 
 def split_variants(text: str) -> list[str]:
@@ -163,9 +178,11 @@ def main(argv=None) -> int:
                                                "own_extrap_mean", "own_ref_mean") if k in m}
             if protocol == "closed-loop":
                 row[protocol]["last_first"] = s["over_time"]["stage2"]["ratio_last_first"]
+                row[protocol] |= on_off_map(s)
         s, _ = E.score("closed-loop", table, feats, runner, queries[views]["val"], tracker,
                        own_track_baselines=False)
-        row["closed-loop-val"] = {"stage2_mean": s["mean_over_decks"]["stage2_mean"]}
+        row["closed-loop-val"] = {"stage2_mean": s["mean_over_decks"]["stage2_mean"]} \
+            | on_off_map(s)
         row["ratio_closed_loop_xhz"] = row["closed-loop"]["stage2_mean"] / row["xhz"]["stage2_mean"]
         runs.append(row)
 
@@ -202,7 +219,7 @@ def main(argv=None) -> int:
         if name != names[0]:
             line += "; against " + names[0] + ", seed by seed: " + ", ".join(
                 f"{label} {e[label]['mean_diff']:+.3f} m (lower on {e[label]['lower_on']} of {n})"
-                for label in PAIRED)
+                for label, _, _ in PAIRED)
         print(line)
     write_json(args.json, {"data": str(args.data), "models": str(args.models),
                            "epochs": args.epochs, "seeds": args.seeds, "runs": runs,

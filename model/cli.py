@@ -60,6 +60,9 @@ def register(sub) -> None:
                    help="models folder(s); the first is the main result, the others add table "
                         "rows (e.g. ablations)")
     e.add_argument("--protocol", choices=("xhz", "closed-loop", "separate-run"), default="xhz")
+    e.add_argument("--split", choices=("test", "val"), default="test",
+                   help="survey split whose frames are the queries (xhz, closed-loop; the "
+                        "training defaults are chosen on val)")
     e.add_argument("--single-view", action="store_true",
                    help="retrieve with the boresight crop alone, as `proteus-edge run "
                         "--single-view` and perspective cameras do")
@@ -108,7 +111,7 @@ def _eval(args: argparse.Namespace) -> int:
     from proteus_edge.views import SINGLE
 
     report = evaluate_many(args.data, args.models, args.protocol, args.cache,
-                           SINGLE if args.single_view else None)
+                           SINGLE if args.single_view else None, args.split)
     print(report["markdown"])
     write_json(args.json, report)
     return 0

@@ -173,13 +173,19 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
     `tracker_config`: the closed-loop tracker's rules (None: edge.tracker's defaults)."""
     if protocol not in PROTOCOLS:
         raise UserError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+    if split not in ("test", "val"):
+        raise UserError(f"unknown split {split!r}; choose test or val")
+    if protocol == "separate-run" and split != "test":
+        raise UserError("separate-run queries the inspection runs, not a survey split: "
+                        "--split is for xhz and closed-loop")
     ds = load_survey(data)
     table = crop_table(ds)
     desc, feats = survey_features(models_dir, ds, table, cache_dir)
     runner = Stage2Runner(models_dir)
     views = view_offsets(runner.cfg) if views is None else check_offsets(views)
     s1 = read_stage1_config(models_dir)
-    out = {"protocol": protocol, "models": str(models_dir), "backbone": s1["backbone"],
+    out = {"protocol": protocol, "split": split if protocol != "separate-run" else None,
+           "models": str(models_dir), "backbone": s1["backbone"],
            "aggregator": s1["aggregator"], "mode": s1["mode"], "ablate": runner.cfg.get("ablate"),
            "view_offsets": list(views)}
 
@@ -237,7 +243,7 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
                                 "p90_m": float(np.quantile(err, 0.9)) if len(err) else None,
                                 "max_m": float(err.max()) if len(err) else None}
     out["_per_query"] = {k: per[k] for k in ("deck", "seq", "order", "err", "sims", "hit1",
-                                             "coarse", "doubt")} | {"cues": x}
+                                             "coarse", "doubt", "on_map")} | {"cues": x}
     return out
 
 
@@ -256,9 +262,18 @@ def survey_queries(table, desc, feats, split: str = "test", views=SINGLE) -> dic
     return {"q": q, "q_xy": table.xy[q], "q_feat": feats[q], "q_deck": table.deck[q],
             "q_yaw": table.yaw[q], "q_desc": place_descriptors(desc, partners[q]),
             "seq": table.scene[q], "order": table.index[q], "db_xy": table.xy[db],
+            "db_mapped": whole_panoramas(table, in_db)[db],
             "db_feat": feats[db], "db_yaw": table.yaw[db], "db_deck": table.deck[db],
             "db_desc": place_descriptors(desc, partners[db], in_db),
             "exits": survey_exits(table)}
+
+
+def whole_panoramas(table, in_db: np.ndarray) -> np.ndarray:
+    """Per crop row: every crop of its panorama is in the database (`in_db`)."""
+    pano = np.char.add(np.char.add(table.scene.astype(str), "/"), table.index.astype(str))
+    _, inverse = np.unique(pano, return_inverse=True)
+    missing = np.bincount(inverse, weights=~in_db, minlength=inverse.max() + 1)
+    return missing[inverse] == 0
 
 
 def run_walk(name: str, table) -> tuple[np.ndarray, np.ndarray]:
@@ -346,6 +361,10 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
             estimates[name] = walk(system)["est"]
     errs = _errors(estimates, q_xy)
     summary = metrics.summarize(q_deck, hit1, hit5, errs)
+    # frames where the survey mapped the place (separate-run: the whole survey is the map)
+    whole = Q.get("db_mapped", np.ones(len(db_xy), bool))
+    mapped = metrics.on_map(q_xy, q_deck, db_xy[whole], Q["db_deck"][whole])
+    summary["coverage"] = metrics.coverage(mapped, errs)
     summary["n_coarse"] = int(coarse.sum())
     summary["n_confirmed"] = int((consistent & ~coarse).sum())   # stage 2 on an agreeing track
     if protocol != "xhz":
@@ -355,7 +374,8 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
         summary["over_time"] = {k: metrics.quarter_errors(order, seq, errs[k]) for k in errs}
     per = {"deck": q_deck, "seq": seq, "order": order, "err": errs, "sims": sims, "hit1": hit1,
            "coarse": coarse, "r1_xy": r1_xy, "hist": hist, "est": est, "pinit": pinit,
-           "wts": wts, "doubt": doubt, "consistent": consistent, "lost": lost}
+           "wts": wts, "doubt": doubt, "consistent": consistent, "lost": lost,
+           "on_map": mapped}
     return summary, per
 
 
@@ -364,23 +384,24 @@ def per_query_errors(per: dict) -> dict:
     error in metres: what a paired comparison across protocols or systems needs
     (model.targets' intervals), and what a plot of one walk needs."""
     return {"seq": [str(s) for s in per["seq"]], "order": [int(o) for o in per["order"]],
-            "deck": [str(d) for d in per["deck"]],
+            "deck": [str(d) for d in per["deck"]], "on_map": [bool(m) for m in per["on_map"]],
             "errors_m": {k: [round(float(e), 4) for e in v] for k, v in per["err"].items()}}
 
 
 def evaluate_many(data, models_dirs: list, protocol: str, cache_dir=DEFAULT_CACHE,
-                  views=None) -> dict:
+                  views=None, split: str = "test") -> dict:
     """The first models folder is the main result; the others (e.g. ablations, other
-    backbones) add rows to the paper-layout tables. `views` as for `evaluate`."""
-    reports = [evaluate(data, m, protocol, cache_dir, views=views) for m in models_dirs]
+    backbones) add rows to the paper-layout tables. `views` and `split` as for `evaluate`."""
+    reports = [evaluate(data, m, protocol, cache_dir, split, views) for m in models_dirs]
     main = {k: v for k, v in reports[0].items() if k != "_per_query"}
     main["per_query"] = per_query_errors(reports[0]["_per_query"])
     rows = [(r["backbone"] + (f"/{r['aggregator']}" if r["aggregator"] != "gem" else ""),
              r["mode"], r["decks"]) for r in reports if not r["ablate"]]
     names = {None: "Full model", "geo": "w/o Geo", "loc": "w/o Loc", "azi": "w/o Azi"}
     abl = [(names[r["ablate"]], r["decks"]) for r in reports]
-    md = ["## Localization (" + protocol + ")", "", metrics.paper_table(rows, "mean"),
-          metrics.paper_table(rows, "p90")]
+    md = ["## Localization (" + protocol + ("" if split == "test" else f", {split} split") + ")",
+          "", metrics.paper_table(rows, "mean"), metrics.paper_table(rows, "p90"),
+          metrics.coverage_markdown(main.get("coverage")), ""]
     if any(r["ablate"] for r in reports):
         md += ["## Ablation", "", metrics.ablation_table(abl, "p90"),
                metrics.ablation_table(abl, "mean")]

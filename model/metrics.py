@@ -66,6 +66,45 @@ def recall_at(query_xy: np.ndarray, db_xy: np.ndarray, topk: np.ndarray, k: int,
     return (d <= radius).any(axis=1)
 
 
+def on_map(query_xy: np.ndarray, query_deck: np.ndarray, db_xy: np.ndarray, db_deck: np.ndarray,
+           radius: float = POSITIVE_RADIUS_M) -> np.ndarray:
+    """Per query: True when a mapped place lies on the query's deck within `radius` (the recall
+    radius). Give as the database the panoramas the survey mapped whole (every crop of theirs
+    in the database), so some crop of theirs looks the query's way: the paper's protocol keeps
+    the other yaws of the query split's own panoramas in the database, and a crop turned 60
+    degrees away from the query is no map of what it sees."""
+    out = np.zeros(len(query_xy), bool)
+    for deck in np.unique(query_deck):
+        q, d = np.flatnonzero(query_deck == deck), np.flatnonzero(db_deck == deck)
+        for s in range(0, len(q) if len(d) else 0, 256):    # bounded memory on a big survey
+            rows = q[s:s + 256]
+            near = np.linalg.norm(db_xy[d][None] - query_xy[rows][:, None], axis=-1) <= radius
+            out[rows] = near.any(axis=1)
+    return out
+
+
+def coverage(mapped: np.ndarray, errors: dict[str, np.ndarray]) -> dict:
+    """Mean error of every system over the frames on the map and over those off it (`on_map`),
+    pooled over the decks: off-map frames gather on a few decks."""
+    part = lambda sel: {k: float(np.mean(e[sel])) if sel.any() else None
+                        for k, e in errors.items()}
+    return {"radius_m": POSITIVE_RADIUS_M, "n_on_map": int(mapped.sum()),
+            "n_off_map": int((~mapped).sum()), "on_map_mean": part(mapped),
+            "off_map_mean": part(~mapped)}
+
+
+def coverage_markdown(c: dict | None) -> str:
+    """One line of a report: errors on the map and off it (`coverage`'s output)."""
+    if not c:
+        return ""
+    names = (("stage2", "stage 2"), ("stage1", "stage 1"), ("own_ref", "the tracker's reference"))
+    part = lambda m: ", ".join(f"{label} {m[k]:.3f} m" for k, label in names
+                               if m.get(k) is not None) or "–"
+    return (f"On the map ({c['n_on_map']} frames with a survey panorama within "
+            f"{c['radius_m']} m): {part(c['on_map_mean'])}; off it ({c['n_off_map']} frames): "
+            f"{part(c['off_map_mean'])} (means over the frames).")
+
+
 def error_stats(err: np.ndarray) -> tuple[float, float]:
     err = np.asarray(err, np.float64)
     err = err[np.isfinite(err)]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from proteus_edge.model import targets
+from proteus_edge.model import metrics, targets
 from proteus_edge.report import write_json
 
 DECKS = ("L0", "L1", "L2", "L3")
@@ -170,7 +170,8 @@ def write_report(out: Path, vessel: Path, times: dict, skipped: list, wall_s: fl
              f"cached: {', '.join(skipped) or 'none'}).", ""]
     for protocol, e in evals.items():
         if e:
-            lines += [f"## Accuracy, `{protocol}` protocol (metres, recalls %)", "", _table(e), ""]
+            lines += [f"## Accuracy, `{protocol}` protocol (metres, recalls %)", "", _table(e), "",
+                      metrics.coverage_markdown(e.get("coverage")), ""]
     if target_rows:
         lines += ["## Accuracy targets", "",
                   "The models' targets on this run. The interval resamples the test walk "

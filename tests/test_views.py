@@ -81,3 +81,28 @@ def test_survey_database_places_never_use_a_query_crop():
     assert all(Q["db_desc"][k, 8:].any() for k in train0)
     single = survey_queries(table, desc, feats, "test")
     assert np.allclose(single["q_desc"], _unit(desc[Q["q"]]), atol=1e-6)
+
+
+def test_survey_coverage_counts_only_panoramas_mapped_whole():
+    """A test query is on the map only where a panorama with every crop in the database lies
+    within the recall radius: its own panorama's and the other test panoramas' other yaws
+    are in the database (the paper's protocol), but none of them looks the query's way."""
+    pytest.importorskip("torch")
+    from proteus_edge.model import metrics
+    from proteus_edge.model.data import CropTable
+    from proteus_edge.model.evaluate import survey_queries
+
+    yaws = [0, 60, 120, 180, 240, 300]
+    frames = np.array([[0.0, 0.0], [10.0, 0.0], [0.3, 0.0], [10.0, 0.2]])   # train, train, test, test
+    table = CropTable(views=[None] * 24, xy=np.repeat(frames, 6, axis=0),
+                      deck=np.array(["L2"] * 24), yaw=np.array(yaws * 4),
+                      scene=np.array(["008"] * 12 + ["009"] * 12),
+                      index=np.repeat(np.array([0, 1, 0, 1]), 6),
+                      split=np.repeat(np.array(["train", "train", "test", "test"]), 6))
+    table.xy[18:] = [40.0, 0.0]          # the second test frame: no train panorama near it
+    desc = np.random.default_rng(3).standard_normal((24, 8)).astype(np.float32)
+    Q = survey_queries(table, desc, np.zeros((24, 4), np.float32), "test", (0, 180))
+    whole = Q["db_mapped"]
+    assert whole.sum() == 12                     # the two train panoramas, all six crops each
+    mapped = metrics.on_map(Q["q_xy"], Q["q_deck"], Q["db_xy"][whole], Q["db_deck"][whole])
+    assert mapped.tolist() == [True, False]      # 0.3 m from a train panorama; only itself

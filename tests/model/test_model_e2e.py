@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from proteus_edge.cli import main as cli
+from proteus_edge.model.data import crop_table, load_survey
 from proteus_edge.model.stage1 import load_stage1
 from proteus_edge.model.stage2 import load_stage2
 from proteus_edge.xhz import XHZDataset
@@ -135,6 +136,15 @@ def test_eval_protocols(trained, protocol):
         err = np.array(pq["errors_m"][name])
         for d, e in r["decks"].items():
             assert err[deck == d].mean() == pytest.approx(e[f"{name}_mean"], abs=1e-3)
+    # the coverage split is over the same frames: on the map and off it
+    c, mapped = r["coverage"], np.array(pq["on_map"])
+    assert c["n_on_map"] + c["n_off_map"] == n_queries and c["n_on_map"] == mapped.sum()
+    stage2 = np.array(pq["errors_m"]["stage2"])
+    for part, sel in (("on_map_mean", mapped), ("off_map_mean", ~mapped)):
+        assert c[part]["stage2"] == (pytest.approx(stage2[sel].mean(), abs=1e-3) if sel.any()
+                                     else None)
+    if protocol == "separate-run":      # the whole survey maps the runs' routes, mostly
+        assert c["n_on_map"] > 0
 
 
 def test_an_inspection_run_is_walked_as_one_sequence_across_its_scenes(tiny_xhz):
@@ -142,7 +152,6 @@ def test_an_inspection_run_is_walked_as_one_sequence_across_its_scenes(tiny_xhz)
     walks a run's scenes as one sequence in timestamp order (per scene without timestamps)."""
     from dataclasses import replace
 
-    from proteus_edge.model.data import crop_table
     from proteus_edge.model.evaluate import run_walk
 
     table = crop_table(XHZDataset.load(tiny_xhz / "runs" / "run1"), yaws=[0])
@@ -162,6 +171,23 @@ def test_eval_bad_input_is_one_clear_error(trained, tmp_path, capsys):
                 "--cache", str(cache)]) == 2
     assert "stage1.json is missing" in capsys.readouterr().err
     assert cli(["train", "--data", str(tmp_path / "nothing"), "--out", str(tmp_path / "M")]) == 2
+    assert cli(["eval", "--data", str(data), "--models", str(trained[1]), "--protocol",
+                "separate-run", "--split", "val", "--cache", str(cache)]) == 2
+    assert "--split is for xhz and closed-loop" in capsys.readouterr().err
+
+
+def test_eval_on_the_val_split_queries_its_frames(trained):
+    data, M, cache, out = trained
+    path = out / "eval-val.json"
+    assert cli(["eval", "--data", str(data), "--models", str(M), "--protocol", "closed-loop",
+                "--split", "val", "--cache", str(cache), "--json", str(path)]) == 0
+    r = json.loads(path.read_text())
+    assert r["split"] == "val" and "val split" in r["markdown"]
+    table = crop_table(load_survey(data))
+    val = (table.split == "val") & (table.yaw == 0)
+    assert r["mean_over_decks"]["n"] == val.sum()
+    assert sorted(zip(r["per_query"]["seq"], r["per_query"]["order"])) == \
+        sorted(zip(table.scene[val].tolist(), table.index[val].tolist()))
 
 
 def train_stage2_variant(trained, name: str, *flags: str):

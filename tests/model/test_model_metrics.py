@@ -115,3 +115,19 @@ def test_block_bootstrap_keeps_decks_and_blocks_and_narrows_with_more_walk():
         return iv[1] - iv[0]
     short, long_ = interval(200), interval(800)
     assert 0.35 < long_ / short < 0.7
+
+
+def test_on_map_needs_a_mapped_place_on_the_deck_within_the_recall_radius():
+    db_xy = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 0.0]])
+    db_deck = np.array(["L1", "L1", "L2"])
+    q_xy = np.array([[0.4, 0.0], [0.6, 0.0], [5.2, 0.1], [2.5, 0.0], [0.1, 0.0]])
+    q_deck = np.array(["L1", "L1", "L2", "L1", "L3"])
+    mapped = metrics.on_map(q_xy, q_deck, db_xy, db_deck)
+    # within 0.5 m; 0.6 m off; on its deck; between two mapped places; a deck with no map
+    assert mapped.tolist() == [True, False, True, False, False]
+    err = {"stage2": np.array([0.1, 2.0, 0.3, 4.0, 6.0])}
+    c = metrics.coverage(mapped, err)
+    assert (c["n_on_map"], c["n_off_map"]) == (2, 3)
+    assert c["on_map_mean"]["stage2"] == pytest.approx(0.2)
+    assert c["off_map_mean"]["stage2"] == pytest.approx(4.0)
+    assert metrics.coverage(np.ones(5, bool), err)["off_map_mean"]["stage2"] is None

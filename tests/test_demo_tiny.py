@@ -56,6 +56,8 @@ def test_demo_tiny_end_to_end_then_cached(tmp_path):
         report["eval"]["closed-loop"]["mean_over_decks"]["stage2_mean"]
         / report["eval"]["xhz"]["mean_over_decks"]["stage2_mean"])
     assert "## Accuracy targets" in md and "per_query" not in report["eval"]["xhz"]
+    sep = report["eval"]["separate-run"]["coverage"]
+    assert f"On the map ({sep['n_on_map']} frames" in md and f"off it ({sep['n_off_map']} frames)" in md
     assert (out / "robot/opt/proteus-edge/current/manifest.json").is_file()
     assert (out / "replay.mcap").is_file() and (out / "bundle/manifest.json").is_file()
 

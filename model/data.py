@@ -65,10 +65,13 @@ class CropTable:
                          self.yaw[rows], self.scene[rows], self.index[rows], self.split[rows],
                          None if self.time_ms is None else self.time_ms[rows])
 
+    def frame_ids(self) -> np.ndarray:
+        """[M] str: one id per panorama ("scene/index"), shared by its crops."""
+        return np.char.add(np.char.add(self.scene.astype(str), "/"), self.index.astype(str))
+
     def partners(self, offsets) -> np.ndarray:
         """[M, V]: each row's crops of the same frame at yaw + offsets (proteus_edge.views)."""
-        return partner_rows(np.char.add(np.char.add(self.scene.astype(str), "/"),
-                                        self.index.astype(str)), self.yaw, offsets)
+        return partner_rows(self.frame_ids(), self.yaw, offsets)
 
     def lookup(self) -> dict[tuple[str, int, int], int]:
         """(scene, frame index, yaw) -> row."""

@@ -270,8 +270,7 @@ def survey_queries(table, desc, feats, split: str = "test", views=SINGLE) -> dic
 
 def whole_panoramas(table, in_db: np.ndarray) -> np.ndarray:
     """Per crop row: every crop of its panorama is in the database (`in_db`)."""
-    pano = np.char.add(np.char.add(table.scene.astype(str), "/"), table.index.astype(str))
-    _, inverse = np.unique(pano, return_inverse=True)
+    _, inverse = np.unique(table.frame_ids(), return_inverse=True)
     missing = np.bincount(inverse, weights=~in_db, minlength=inverse.max() + 1)
     return missing[inverse] == 0
 

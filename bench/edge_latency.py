@@ -83,11 +83,13 @@ def build_standin(out: Path, map_size: int) -> None:
     from proteus_edge.export.quantize import quantize_model
     from proteus_edge.model.stage1 import Stage1Model
     from proteus_edge.model.stage2 import Stage2Model
+    from proteus_edge.model.train_stage1 import STAGE1_DEFAULTS
 
     torch.manual_seed(0)
     work = Path(tempfile.mkdtemp(prefix="bench-edge-"))
     out.mkdir(parents=True, exist_ok=True)
-    s1 = Stage1Model("efficientnet_lite0", "gem", pretrained=False, input_size=320).eval()
+    s1 = Stage1Model("efficientnet_lite0", "gem", pretrained=False, input_size=320,
+                     spatial_grid=STAGE1_DEFAULTS["spatial_grid"]).eval()   # as trained
     fp32 = ox.export_stage1(s1, work / "s1.onnx", (320, 320))
     pre = ox.prepare_for_quantization(fp32, work / "s1.pre.onnx")
     rng = np.random.default_rng(0)

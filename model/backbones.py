@@ -171,6 +171,32 @@ class Backbone(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net.forward_features(x)
 
+    # ---- the map entering the head (the source of stage 1's spatial grid) ---------------
+    def _has_conv_head(self) -> bool:
+        return self.kind == "cnn" and all(hasattr(self.net, a) for a in
+                                          ("conv_stem", "bn1", "blocks", "conv_head", "bn2"))
+
+    @property
+    def pre_head_features(self) -> int:
+        """Channels of the map entering the head: an EfficientNet's last block (320 on
+        Lite0, before conv_head widens it to 1280); the last map or tokens otherwise."""
+        return int(self.net.conv_head.in_channels) if self._has_conv_head() else self.num_features
+
+    @property
+    def patch_grid(self) -> tuple[int, int]:
+        gh, gw = self.net.patch_embed.grid_size
+        return int(gh), int(gw)
+
+    def maps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(map entering the head, last map): forward_features with the step before
+        conv_head kept, the same ops as timm's EfficientNet.forward_features."""
+        if not self._has_conv_head():
+            out = self.forward(x)
+            return out, out
+        net = self.net
+        pre = net.blocks(net.bn1(net.conv_stem(x)))
+        return pre, net.bn2(net.conv_head(pre))
+
     # ---- split for fine-tuning with cached activations (CNNs only) --------------------
     def split_cnn(self, trainable_blocks: int) -> tuple[nn.Module, nn.Module]:
         """(frozen_head, trainable_tail) of an EfficientNet-style CNN: the tail is the last

@@ -22,6 +22,9 @@ def register(sub) -> None:
     p.add_argument("--s1-anchors", type=int, help="stage-1 anchors per epoch (default 2000)")
     p.add_argument("--trainable-blocks", type=int,
                    help="CNN blocks fine-tuned besides conv_head (default 0; the rest is cached)")
+    p.add_argument("--spatial-grid", type=int, metavar="G",
+                   help="append G x G mean pools of the map entering the backbone's head to "
+                        "stage 2's visual feature (default 2; 0 = the paper's pooled feature)")
     p.add_argument("--epochs", type=int, help="stage-2 epochs (CPU default 12)")
     p.add_argument("--lr", type=float, help="stage-2 learning rate (CPU default 3e-4; paper 2e-5)")
     p.add_argument("--paper-schedule", action="store_true",
@@ -87,7 +90,8 @@ def _train(args: argparse.Namespace) -> int:
           "seed": args.seed}
     for key, val in (("input_size", args.input_size), ("epochs", args.s1_epochs),
                      ("anchors_per_epoch", args.s1_anchors),
-                     ("trainable_blocks", args.trainable_blocks)):
+                     ("trainable_blocks", args.trainable_blocks),
+                     ("spatial_grid", args.spatial_grid)):
         if val is not None:
             s1[key] = val
     s2 = {"ablate": args.ablate, "seed": args.seed}

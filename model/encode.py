@@ -50,8 +50,19 @@ class SplitStage1:
         self.frozen.eval()
         return self.frozen(x)
 
+    def maps(self, acts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(map entering the head, last map) from frozen activations: the CNN tail is the
+        trainable blocks then conv_head and bn2 (Backbone.split_cnn)."""
+        acts = acts.float()
+        if self.model.kind != "cnn":
+            out = self.tail(acts)
+            return out, out
+        pre = self.tail[:-2](acts)
+        return pre, self.tail[-2:](pre)
+
     def from_acts(self, acts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.model.heads(self.tail(acts.float()))
+        pre, out = self.maps(acts)
+        return self.model.heads(out, pre)
 
     def trainable_parameters(self):
         return list(self.tail.parameters()) + list(self.model.aggregator.parameters())

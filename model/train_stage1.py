@@ -16,6 +16,7 @@ fits its projection on XHZ. `pre` stops there: backbone weights untouched.
 - triplet margin loss on cosine similarity; AdamW; best epoch by val R@1 (val protocol of the
   paper: yaw-0 queries vs the other yaws of val), epoch 0 = before fine-tuning included, so
   fine-tuning never ships a worse model than it started from.
+Both modes end by fitting the spatial grid's scale (stage1.Stage1Model) on the train crops.
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ STAGE1_DEFAULTS = {
     "backbone": "efficientnet_lite0", "aggregator": "gem", "dim": 512, "mode": "tra",
     "epochs": 3, "trainable_blocks": 0, "batch": 32, "lr": 3e-4, "weight_decay": 1e-4,
     "margin": 0.1, "n_neg": 4, "neg_radius": 2.0, "anchors_per_epoch": 2000,
-    "augment": True, "anchor_pool": 2000, "seed": 0,
+    "augment": True, "anchor_pool": 2000, "seed": 0, "spatial_grid": 2,
 }
 
 
@@ -104,7 +105,8 @@ def train_stage1(ds, table: CropTable, cfg: dict, cache_dir, weights=None,
     keep_freed_memory()
     torch.manual_seed(cfg["seed"])
     model = Stage1Model(cfg["backbone"], cfg["aggregator"], cfg["dim"], weights=weights,
-                        input_size=cfg.get("input_size"), timm_kwargs=cfg.get("timm_kwargs"))
+                        input_size=cfg.get("input_size"), timm_kwargs=cfg.get("timm_kwargs"),
+                        spatial_grid=cfg["spatial_grid"])
     model.eval()
     size = model.spec.input_size
     split = SplitStage1(model, cfg["trainable_blocks"] if model.kind == "cnn" else 0)
@@ -127,7 +129,22 @@ def train_stage1(ds, table: CropTable, cfg: dict, cache_dir, weights=None,
         report |= finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log, times)
         report["finetune_s"] = round(time.time() - t1, 1)
     model.mode = cfg["mode"]
+    report["spatial_grid"], report["grid_scale"] = model.spatial_grid, fit_grid_scale(split, acts[train])
     return model, split, acts, report
+
+
+@torch.no_grad()
+def fit_grid_scale(split: SplitStage1, acts: torch.Tensor) -> float | None:
+    """Scale the spatial grid so its mean norm over `acts` equals the pooled feature's."""
+    model = split.model
+    if not model.spatial_grid:
+        return None
+    model.grid_scale.fill_(1.0)
+    _, feats = descriptors_features(split, acts)
+    pooled = 2 * model.backbone.num_features
+    model.fit_grid_scale(float(np.linalg.norm(feats[:, :pooled], axis=1).mean()),
+                         float(np.linalg.norm(feats[:, pooled:], axis=1).mean()))
+    return float(model.grid_scale)
 
 
 def finetune(split, ds, table, acts, train, cfg, cache_dir, size, report, log, times) -> dict:

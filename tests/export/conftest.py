@@ -40,7 +40,9 @@ def tiny_models(tiny_xhz, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("tiny_models")
     torch.manual_seed(0)
-    s1 = Stage1Model("efficientnet_lite0", "gem", 64, pretrained=False, input_size=64).eval()
+    s1 = Stage1Model("efficientnet_lite0", "gem", 64, pretrained=False, input_size=64,
+                     spatial_grid=2).eval()       # the feature as `proteus-edge train` makes it
+    s1.grid_scale.fill_(4.0)
     save_stage1(s1, out)
     s2 = Stage2Model(s1.feature_dim, dim=32, heads=2, pair_dim=16, yaw_dim=16).eval()
     ds = load_survey(tiny_xhz)

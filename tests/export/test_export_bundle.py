@@ -47,7 +47,7 @@ def test_export_is_reproducible(tiny_xhz, tiny_models, tmp_path):
 
 
 class OtherVPR(nn.Module):
-    """A contract-true stage 1 whose feature is 48 wide (the fixture's stage 2 reads 2560)."""
+    """A contract-true stage 1 whose feature is 48 wide (the fixture's stage 2 reads 3840)."""
 
     def __init__(self):
         super().__init__()
@@ -68,7 +68,7 @@ def test_user_stage1_with_other_feature_dim_is_refused(tiny_xhz, tiny_models, tm
                           opset_version=17, dynamo=False)
     out = tmp_path / "bundle"
     with pytest.raises(UserError, match=r"'feature' output has 48 values but the stage 2 .* "
-                                        r"trained on 2560-value features") as err:
+                                        r"trained on 3840-value features") as err:
         export(tiny_models, tiny_xhz, out, "int8", calib_images=16, stage1_onnx=path)
     assert "\n" not in str(err.value)
     assert not out.exists()

@@ -36,9 +36,12 @@ def test_models_folder_contract(trained):
     data, M, _, out = trained
     s1 = json.loads((M / "stage1.json").read_text())
     s2 = json.loads((M / "stage2.json").read_text())
-    assert s1["descriptor_dim"] == 512 and s1["feature_dim"] == 2560 and s1["mode"] == "tra"
+    # the feature: [max; mean] of the 1280-channel last map, then the 2 x 2 grid of the
+    # 320-channel map entering conv_head (the training default)
+    assert s1["descriptor_dim"] == 512 and s1["feature_dim"] == 2560 + 4 * 320 == 3840
+    assert s1["mode"] == "tra" and s1["spatial_grid"] == 2
     assert s1["input_size"] == [64, 64] and s1["normalization"] == "inside"
-    assert s2["tau"] == 10.0 and s2["ablate"] is None and s2["feature_dim"] == 2560
+    assert s2["tau"] == 10.0 and s2["ablate"] is None and s2["feature_dim"] == 3840
     assert s2["yaw_encoding"] == "degrees"      # the paper's azimuths unless asked otherwise
     report = json.loads((M / "train_report.json").read_text())
     assert report == json.loads((out / "train.json").read_text())
@@ -55,6 +58,20 @@ def test_models_folder_contract(trained):
     from proteus_edge.calib.ship import CoordNorm
     n = CoordNorm.from_dict(s2["coord_norm"]).normalize(xy)
     assert n.min() >= -1 - 1e-9 and n.max() <= 1 + 1e-9
+
+
+def test_grid_scale_evens_the_two_parts_of_the_feature(trained):
+    from proteus_edge.model.train import survey_features
+
+    data, M, cache, _ = trained
+    report = json.loads((M / "train_report.json").read_text())["stage1"]
+    assert report["grid_scale"] == json.loads((M / "stage1.json").read_text())["grid_scale"]
+    ds = load_survey(data)
+    table = crop_table(ds)
+    _, feats = survey_features(M, ds, table, cache)
+    train = feats[table.split == "train"]
+    pooled, grid = (np.linalg.norm(part, axis=1).mean() for part in (train[:, :2560], train[:, 2560:]))
+    assert report["grid_scale"] != 1.0 and grid == pytest.approx(pooled, rel=1e-3)
 
 
 def test_confidence_is_fitted_for_the_views_and_for_the_crop_alone(trained, tmp_path,
@@ -229,3 +246,16 @@ def test_lookalike_flag_reaches_training_and_the_models_folder(trained):
     assert report["stage2"]["cfg"]["r1_lookalike"] == 0.5
     M_off = train_stage2_variant(trained, "M_default")
     assert json.loads((M_off / "stage2.json").read_text())["train"]["r1_lookalike"] == 0.0
+
+
+def test_spatial_grid_0_trains_the_papers_feature(trained, capsys):
+    data, _, cache, out = trained
+    assert cli(["train", "--data", str(data), "--out", str(out / "M_paper"), "--input-size",
+                "64", "--mode", "pre", "--spatial-grid", "0", "--epochs", "1",
+                "--cache", str(cache)]) == 0
+    s1 = json.loads((out / "M_paper" / "stage1.json").read_text())
+    assert s1["spatial_grid"] == 0 and s1["feature_dim"] == 2560
+    assert json.loads((out / "M_paper" / "stage2.json").read_text())["feature_dim"] == 2560
+    assert cli(["train", "--data", str(data), "--out", str(out / "M_bad"),
+                "--spatial-grid", "-1", "--cache", str(cache)]) == 2
+    assert "spatial grid -1" in capsys.readouterr().err

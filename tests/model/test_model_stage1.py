@@ -1,5 +1,5 @@
-"""Stage 1: backbone registry, Lite0 weights, aggregators, one-pass descriptor + feature,
-ONNX parity, the cached-activation path and the kornia crops."""
+"""Stage 1: backbone registry, Lite0 weights, aggregators, one-pass descriptor + feature (with
+and without the spatial grid), ONNX parity, the cached-activation path and the kornia crops."""
 from __future__ import annotations
 
 import cv2
@@ -14,7 +14,7 @@ from proteus_edge.errors import UserError
 from proteus_edge.model.backbones import lite0_weights_path
 from proteus_edge.model.crops_torch import augment, crop_batch
 from proteus_edge.model.encode import SplitStage1
-from proteus_edge.model.stage1 import Stage1Model, load_stage1, save_stage1
+from proteus_edge.model.stage1 import Stage1Model, grid_pool, load_stage1, save_stage1
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +61,44 @@ def test_descriptor_and_feature_in_one_pass(lite0):
     assert lite0.config()["normalization"] == "inside" and lite0.config()["channel_order"] == "RGB"
 
 
+@pytest.fixture(scope="module")
+def lite0_grid():
+    m = Stage1Model("efficientnet_lite0", input_size=96, spatial_grid=2).eval()
+    m.grid_scale.fill_(3.0)
+    return m
+
+
+def test_spatial_grid_is_the_last_block_map_pooled_by_quadrant(lite0, lite0_grid):
+    x = torch.rand(3, 3, 96, 96)
+    with torch.no_grad():
+        d, f = lite0_grid(x)
+        _, f0 = lite0(x)             # same pretrained weights, no grid
+        net = lite0_grid.backbone.net
+        pre = net.blocks(net.bn1(net.conv_stem((x - 0.5) / 0.5)))     # [3, 320, 3, 3]
+    assert pre.shape[1] == 320 == lite0_grid.backbone.pre_head_features
+    assert f.shape == (3, 2 * 1280 + 4 * 320) == (3, lite0_grid.feature_dim)
+    assert d.shape == (3, 512) and torch.allclose(f[:, :2560], f0, atol=1e-5)
+    # channel-major quadrant means of the 3x3 map, times the fitted scale; the top-left
+    # quadrant of an odd map takes rows and columns 0..1, as adaptive pooling cuts it
+    want = 3.0 * torch.nn.functional.adaptive_avg_pool2d(pre, 2).flatten(1)
+    assert torch.allclose(f[:, 2560:], want, atol=1e-5)
+    assert torch.allclose(f[:, 2560:2564].view(3, 4)[:, 0] / 3.0, pre[:, 0, :2, :2].mean((1, 2)),
+                          atol=1e-5)
+    assert not torch.allclose(want[:, 0::4], want[:, 3::4], atol=1e-3)   # quadrants differ
+
+
+def test_grid_pool_matches_adaptive_pooling_on_any_map():
+    for h, w, g in ((10, 10, 2), (7, 5, 3), (2, 3, 3), (4, 4, 1)):
+        x = torch.randn(2, 5, h, w)
+        assert torch.allclose(grid_pool(x, g),
+                              torch.nn.functional.adaptive_avg_pool2d(x, g).flatten(1), atol=1e-6)
+
+
+def test_spatial_grid_bad_size_is_refused():
+    with pytest.raises(UserError, match="spatial grid -1"):
+        Stage1Model("efficientnet_lite0", input_size=64, spatial_grid=-1)
+
+
 def test_user_weights_file_for_a_vit(tmp_path):
     # A small randomly initialised DINOv2-style ViT saved to a file and loaded back.
     kw = {"depth": 2, "embed_dim": 64, "num_heads": 2}
@@ -84,6 +122,14 @@ def test_user_weights_file_for_a_vit(tmp_path):
         Stage1Model("dinov2_vits14", input_size=56, timm_kwargs=kw)
     with pytest.raises(UserError, match="unknown backbone"):
         Stage1Model("no_such_net")
+    # the spatial grid of a ViT pools the patch tokens on their 4 x 4 grid
+    g = Stage1Model("dinov2_vits14", weights=tmp_path / "vit.pth", input_size=56,
+                    timm_kwargs=kw, spatial_grid=2).eval()
+    with torch.no_grad():
+        _, fg = g(x)
+    patches = tokens[:, 1:].transpose(1, 2).reshape(2, 64, 4, 4)
+    assert fg.shape == (2, 128 + 4 * 64)
+    assert torch.allclose(fg[:, 128:], grid_pool(patches, 2), atol=1e-5)
 
 
 def _onnx_parity(model, x, path):
@@ -107,6 +153,12 @@ def test_stage1_onnx_matches_torch(tmp_path, aggregator):
     _onnx_parity(model, torch.rand(2, 3, 64, 64), tmp_path / "s1.onnx")
 
 
+def test_stage1_onnx_with_the_spatial_grid_matches_torch(tmp_path, lite0_grid):
+    # 96 px gives a 3 x 3 map: the grid's cells overlap, which adaptive pooling's own ONNX
+    # export cannot express
+    _onnx_parity(lite0_grid, torch.rand(2, 3, 96, 96), tmp_path / "s1g.onnx")
+
+
 def test_save_load_roundtrip_and_cached_path(tmp_path, lite0):
     lite0.aggregator.p.data.fill_(2.5)               # a non-default trained value survives
     save_stage1(lite0, tmp_path)
@@ -121,6 +173,30 @@ def test_save_load_roundtrip_and_cached_path(tmp_path, lite0):
         with torch.no_grad():
             d, f = split.from_acts(split.frozen_acts(x))
         assert torch.allclose(d, a[0], atol=1e-5) and torch.allclose(f, a[1], atol=1e-4)
+
+
+def test_grid_roundtrip_and_a_folder_from_before_the_grid(tmp_path, lite0_grid):
+    save_stage1(lite0_grid, tmp_path / "g")
+    loaded = load_stage1(tmp_path / "g")
+    cfg = loaded.config()
+    assert cfg["spatial_grid"] == 2 and cfg["grid_scale"] == 3.0 and cfg["feature_dim"] == 3840
+    x = torch.rand(2, 3, 96, 96)
+    with torch.no_grad():
+        want = lite0_grid(x)[1]
+        assert torch.allclose(loaded(x)[1], want, atol=1e-5)
+        for k in (0, 1):          # the cached path gives the same grid, trained blocks or not
+            split = SplitStage1(loaded, k)
+            assert torch.allclose(split.from_acts(split.frozen_acts(x))[1], want, atol=1e-4)
+    # a folder written before the grid: no spatial_grid key, no grid_scale tensor
+    old = Stage1Model("efficientnet_lite0", input_size=96).eval()
+    save_stage1(old, tmp_path / "old")
+    state = torch.load(tmp_path / "old" / "stage1.pt", weights_only=True)
+    del state["grid_scale"]
+    torch.save(state, tmp_path / "old" / "stage1.pt")
+    cfg_path = tmp_path / "old" / "stage1.json"
+    cfg_path.write_text(cfg_path.read_text().replace('"spatial_grid": 0,', ""))
+    back = load_stage1(tmp_path / "old")
+    assert back.spatial_grid == 0 and back.feature_dim == 2560
 
 
 def test_kornia_crop_matches_calib_crop():

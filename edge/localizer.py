@@ -277,7 +277,9 @@ class Localizer:
             if missing:
                 raise UserError(f"{path}: map lacks {missing}")
             desc = np.asarray(data["descriptors"], np.float32)
-            feats = np.asarray(data["features"], np.float32)
+            feats = np.asarray(data["features"])
+            if feats.dtype not in (np.float16, np.float32):
+                feats = feats.astype(np.float32)
             pos = np.asarray(data["positions"], np.float64)
             yaw = np.asarray(data["yaw"], np.float32)
             deck = np.asarray(data["deck"], np.int64)
@@ -307,6 +309,8 @@ class Localizer:
                                 f"{len(self.view_offsets)}] map rows (or -1) for the "
                                 f"manifest's views {list(self.view_offsets)}; re-export")
             self.places = np.ascontiguousarray(place_descriptors(desc, partners))
+        # Kept in the file's precision (float16 in exported maps: half the memory of the
+        # largest array here); the one retrieved row per frame is widened into stage 2's input.
         self.features = np.ascontiguousarray(feats)
         self.positions = pos
         self.positions_norm = self.norm.normalize(pos).astype(np.float32)

@@ -53,6 +53,18 @@ def test_retrieval_history_and_stage2_wiring(bundle_dir):
     assert loc.localize(_frame(5, 5)).status == "coarse"
 
 
+def test_map_features_stay_half_precision_and_reach_stage2_exactly(bundle_dir):
+    loc = Localizer(load_bundle(bundle_dir, contract=True))
+    stored = np.load(bundle_dir / "map.npz")["features"]
+    assert stored.dtype == np.float16 and loc.features.dtype == np.float16   # no f32 copy
+    for i in range(3):
+        est = loc.localize(_frame(i, i))
+    assert est.status == "ok"                # stage 2 ran on this frame
+    row = loc._rf[0, 0]                      # the retrieved crop's feature, as stage 2 got it
+    assert row.dtype == np.float32
+    assert np.array_equal(row, stored[est.reference_index].astype(np.float32))
+
+
 def test_calibrated_confidence_from_the_manifest(bundle_dir, tmp_path):
     """The logistic confidence of model/confidence.py, carried in the manifest, replaces the
     retrieval heuristic once stage 2 runs; below ok_confidence the status stays coarse."""

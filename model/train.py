@@ -104,6 +104,12 @@ def main(data, out, stage="all", stage1_cfg=None, stage2_cfg=None, weights=None,
         if stage == "2":
             if not (out / "stage1.json").is_file():
                 raise UserError(f"{out}/stage1.json is missing: run --stage 1 (or all) first")
+            have = int(read_stage1_config(out).get("spatial_grid", 0))
+            want = (stage1_cfg or {}).get("spatial_grid", have)
+            if int(want) != have:     # the grid is part of stage 1's feature output
+                raise UserError(f"--spatial-grid {want}: the stage 1 in {out} has spatial grid "
+                                f"{have}, and --stage 2 keeps it; train stage 1 again "
+                                f"(--stage all or 1) to change the feature")
             desc, feats = survey_features(out, ds, table, cache_dir)
         norm = CoordNorm.fit(np.array([[f.x, f.y] for f in ds.frames()]))
         cfg2 = dict(stage2_cfg or {})

@@ -259,3 +259,7 @@ def test_spatial_grid_0_trains_the_papers_feature(trained, capsys):
     assert cli(["train", "--data", str(data), "--out", str(out / "M_bad"),
                 "--spatial-grid", "-1", "--cache", str(cache)]) == 2
     assert "spatial grid -1" in capsys.readouterr().err
+    # stage 2 alone keeps the folder's stage 1, so asking it for another grid is refused
+    assert cli(["train", "--data", str(data), "--out", str(out / "M_paper"), "--stage", "2",
+                "--spatial-grid", "2", "--epochs", "1", "--cache", str(cache)]) == 2
+    assert "has spatial grid 0, and --stage 2 keeps it" in capsys.readouterr().err

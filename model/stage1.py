@@ -82,10 +82,9 @@ class Stage1Model(nn.Module):
         self.mode = "pre"
 
     # ---- heads on the backbone output (shared by forward and the cached fine-tuning) ---
-    def heads(self, out: torch.Tensor, pre: torch.Tensor | None = None
-              ) -> tuple[torch.Tensor, torch.Tensor]:
+    def heads(self, out: torch.Tensor, pre: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """`out`: the backbone's last map (or tokens); `pre`: the map entering its head (the
-        spatial grid's source; None: `out`)."""
+        spatial grid's source; Backbone.maps and SplitStage1.maps give both)."""
         if self.kind == "vit":
             prefix = self.backbone.num_prefix_tokens
             cls, patches = out[:, 0], out[:, prefix:]
@@ -95,8 +94,7 @@ class Stage1Model(nn.Module):
             local = out.flatten(2)                                  # [N, C, h*w]
             feature = torch.cat([local.amax(dim=2), local.mean(dim=2)], dim=1)
         if self.spatial_grid:
-            feature = torch.cat([feature, self.grid_scale * self.grid(out if pre is None
-                                                                     else pre)], dim=1)
+            feature = torch.cat([feature, self.grid_scale * self.grid(pre)], dim=1)
         return self.aggregator(local), feature
 
     def grid(self, pre: torch.Tensor) -> torch.Tensor:
@@ -105,12 +103,6 @@ class Stage1Model(nn.Module):
             pre = pre[:, self.backbone.num_prefix_tokens:].transpose(1, 2)
             pre = pre.reshape(pre.shape[0], pre.shape[1], gh, gw)
         return grid_pool(pre, self.spatial_grid)
-
-    @torch.no_grad()
-    def fit_grid_scale(self, pooled_norm: float, grid_norm: float) -> None:
-        """grid_scale so that the grid part's mean norm equals the pooled part's (both
-        measured with grid_scale 1 over the training crops)."""
-        self.grid_scale.fill_(pooled_norm / max(grid_norm, 1e-12))
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = (image - self.mean) / self.std

@@ -142,8 +142,9 @@ def fit_grid_scale(split: SplitStage1, acts: torch.Tensor) -> float | None:
     model.grid_scale.fill_(1.0)
     _, feats = descriptors_features(split, acts)
     pooled = 2 * model.backbone.num_features
-    model.fit_grid_scale(float(np.linalg.norm(feats[:, :pooled], axis=1).mean()),
-                         float(np.linalg.norm(feats[:, pooled:], axis=1).mean()))
+    pooled_norm = float(np.linalg.norm(feats[:, :pooled], axis=1).mean())
+    grid_norm = float(np.linalg.norm(feats[:, pooled:], axis=1).mean())
+    model.grid_scale.fill_(pooled_norm / max(grid_norm, 1e-12))
     return float(model.grid_scale)
 
 

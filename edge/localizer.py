@@ -33,6 +33,7 @@ from proteus_edge.edge.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUT
                                       Bundle)
 from proteus_edge.edge.tracker import DeckVote, Tracker, TrackerConfig  # noqa: F401 (re-export)
 from proteus_edge.errors import UserError
+from proteus_edge.ort_session import session_options
 from proteus_edge.views import SINGLE, check_offsets, place_descriptors, query_place
 
 log = logging.getLogger("proteus_edge.edge.localizer")
@@ -171,11 +172,7 @@ class Localizer:
         self._camera_crops: dict[tuple[int, int], object] = {}
 
         # --- ONNX Runtime sessions (one thread by default: the edge's one core)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = max(1, int(threads))
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts = session_options(threads)
         try:
             self.stage1 = ort.InferenceSession(str(bundle.file("stage1.onnx")), opts,
                                                providers=["CPUExecutionProvider"])

@@ -1,6 +1,7 @@
 """`proteus-edge keygen` and `proteus-edge bundle verify|info` (the export command joins here)."""
 from __future__ import annotations
 
+import argparse
 import sys
 import tarfile
 from dataclasses import replace
@@ -31,8 +32,11 @@ def register(sub) -> None:
     e.add_argument("--float-first-convs", type=int, default=q.float_first_convs, metavar="N",
                    help=f"keep the first N convolutions (the stem) in float (default "
                         f"{q.float_first_convs})")
-    e.add_argument("--reduce-range", action="store_true",
-                   help="7-bit weights, for x86 CPUs without VNNI")
+    e.add_argument("--reduce-range", action=argparse.BooleanOptionalAction,
+                   default=q.reduce_range,
+                   help="7-bit weights (default), the same numbers on every CPU; "
+                        "--no-reduce-range: 8-bit, a little more exact, but on x86 CPUs "
+                        "without VNNI ONNX Runtime needs its slower exact kernels for them")
     e.add_argument("--exclude-op", action="append", default=[], metavar="OP",
                    help="keep nodes of this op type in float (repeatable)")
     e.add_argument("--stage1-onnx", type=Path,

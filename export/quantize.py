@@ -2,8 +2,7 @@
 
 Settings are explicit because depthwise nets like EfficientNet-Lite lose accuracy with careless
 ones: per-channel vs per-tensor weights, the calibration method, `reduce_range` (7-bit weights,
-needed on x86 CPUs without VNNI; this machine has VNNI, many ARM boards don't need it) and the
-nodes kept in float are all options; bench/quant_ablation.py measures what each costs.
+the default: see `QuantSettings.reduce_range`) and the nodes kept in float are all options; bench/quant_ablation.py measures what each costs.
 
 Calibration is run here rather than inside `quantize_static`, for two reasons measured on the
 demo vessel: ORT's histogram calibrators (entropy, percentile) keep every activation of every
@@ -45,7 +44,17 @@ class QuantSettings:
     # whatever this says (export/main.py).
     method: str = "percentile"
     per_channel: bool = True
-    reduce_range: bool = False
+    # 7-bit weights: on x86 CPUs without VNNI ONNX Runtime's fast int8 kernel saturates on
+    # 8-bit ones (proteus_edge/ort_session.py), so an 8-bit bundle computes other numbers on an
+    # AVX2-only robot than where export validated it, or runs ORT's exact kernels there, which
+    # are slower. 7-bit weights cannot saturate: the same numbers everywhere at full speed.
+    # The figures above were measured on a VNNI machine with 8-bit weights. On an AVX2-only
+    # AMD EPYC, demo vessel, stage 1 of a fresh `make demo` (export --json; /tmp probe of 48
+    # crops): 8-bit R@1 81.4 vs fp32 76.8, descriptor cosine to fp32 0.994 (0.999 with the
+    # exact kernels, 27.8 ms instead of 22.9), stage-2 feature error 47 % (16 % exact); 7-bit
+    # R@1 79.9, cosine 0.998 with either kernel (identical outputs), feature error 25 %, 23.0 ms,
+    # stage 2 int8 -0.03 %.
+    reduce_range: bool = True
     exclude: tuple[str, ...] = ()          # node names (or name prefixes) kept in float
     exclude_op_types: tuple[str, ...] = ()  # e.g. ("Sigmoid",)
     only_prefixes: tuple[str, ...] = ()     # quantize only nodes whose name starts so
@@ -360,8 +369,7 @@ def quantize_model(fp32_path: Path, int8_path: Path, calibration: dict[str, np.n
 def session(path: Path, threads: int = 1):
     import onnxruntime as ort
 
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    from proteus_edge.ort_session import session_options
+
+    return ort.InferenceSession(str(path), session_options(threads),
+                                providers=["CPUExecutionProvider"])

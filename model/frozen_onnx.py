@@ -72,11 +72,10 @@ def export_frozen(split, size: int, path: Path) -> Path:
 def ort_session(path: Path, threads: int | None = None):
     import onnxruntime as ort
 
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = int(threads or os.cpu_count() or 1)
-    opts.inter_op_num_threads = 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    from proteus_edge.ort_session import session_options
+
+    return ort.InferenceSession(str(path), session_options(threads or os.cpu_count() or 1),
+                                providers=["CPUExecutionProvider"])
 
 
 class FrozenRunner:

@@ -1,0 +1,49 @@
+"""ONNX Runtime session options shared by the edge runtime, export and training (no torch).
+
+int8 on x86 CPUs without VNNI: ONNX Runtime's fast U8S8 kernel adds each pair of u8 x s8
+products in 16 bits (vpmaddubsw), which saturates when both factors are large; CPUs with VNNI,
+and ARM, add them exactly. The same int8 model then gives other numbers on an AVX2-only robot
+than on the machine where export validated it. On an AVX2-only AMD EPYC the demo's stage-1
+descriptors fell to a cosine of 0.987 with fp32 (0.998 exact), and the tiny preset's int8 export
+lost 12 points of R@1. Two guards, so a bundle computes the same numbers on every CPU:
+- export quantizes weights to 7 bits (export/quantize.py), so no pair can saturate;
+- here, `session.x64quantprecision` = 1 makes ONNX Runtime use its exact kernels on such CPUs,
+  for any model (an 8-bit-weight bundle, a user's own int8 stage 1)."""
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+
+VNNI_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+X86 = ("x86_64", "amd64")
+
+
+def int8_pairs_saturate(cpuinfo: Path = Path("/proc/cpuinfo"), machine: str | None = None
+                        ) -> bool:
+    """True on an x86 CPU without VNNI (read from the kernel's CPU flags; False where they
+    cannot be read, e.g. off Linux)."""
+    if (machine or platform.machine()).lower() not in X86:
+        return False
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return False
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return not set(line.partition(":")[2].split()) & VNNI_FLAGS
+    return False
+
+
+def session_options(threads: int = 1):
+    """Options for every inference session: `threads` intra-op threads, one inter-op, full
+    graph optimization, exact int8 on CPUs whose fast kernel saturates."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = max(1, int(threads))
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if int8_pairs_saturate():
+        opts.add_session_config_entry("session.x64quantprecision", "1")
+    return opts

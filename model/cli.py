@@ -46,6 +46,10 @@ def register(sub) -> None:
     p.add_argument("--yaw-encoding", choices=("degrees", "sincos"),
                    help="azimuths into stage 2's psi_yaw: the paper's degrees, or sin and cos "
                         "(359 and 1 degrees are neighbours)")
+    p.add_argument("--geo-frame", choices=("world", "local"),
+                   help="positions into stage 2's pair descriptors and regressor: the paper's "
+                        "ship coordinates (world), or coordinates in the local affine frame "
+                        "that the displacement is read in (local)")
     p.add_argument("--tuples-per-epoch", type=int,
                    help="stage-2 tuples drawn per epoch (CPU default 1600; 0 = all, as the paper)")
     p.add_argument("--views", type=_offsets, metavar="DEG[,DEG…]",
@@ -98,6 +102,7 @@ def _train(args: argparse.Namespace) -> int:
     for key, val in (("epochs", args.epochs), ("lr", args.lr), ("r1_source", args.r1_source),
                      ("history_noise", args.history_noise), ("history", args.history),
                      ("view_offsets", args.views), ("yaw_encoding", args.yaw_encoding),
+                     ("geo_frame", args.geo_frame),
                      ("r1_lookalike", args.r1_lookalike),
                      ("tuples_per_epoch", None if args.tuples_per_epoch is None
                       else (args.tuples_per_epoch or None))):

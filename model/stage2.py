@@ -38,6 +38,15 @@ last layer (the same function family), but on a 160 m vessel a 0.25 m step is 0.
 units, which psi_pair's default-initialized first layer barely sees. unit_m = 1 is the plain
 network (models trained before it existed load so).
 
+`geo_frame="local"` (beyond the paper; train_stage2's default): the positions enter psi_pair and
+psi_reg as coordinates in the local frame (c, T) that delta_local is read in, (p - c) T and
+(p_init - c) T, instead of ship coordinates. In the paper's form the network must rotate the
+history's step from ship axes into T, a product of its inputs that an MLP learns poorly, so it
+shrinks delta_local toward the centroid, which lies behind the walker. In the local frame the
+estimate moves with the references under any rigid motion (tested), and "one more step" is a
+linear map. w/o Loc has no local frame and keeps ship coordinates. Models from before it load
+as "world".
+
 Models folder: M/stage2.pt (state dict) + M/stage2.json (dims, tau, ablation, unit_m, coord_norm).
 """
 from __future__ import annotations
@@ -55,6 +64,7 @@ from proteus_edge.views import SINGLE
 
 ABLATIONS = ("geo", "loc", "azi")
 YAW_ENCODINGS = ("degrees", "sincos")
+GEO_FRAMES = ("world", "local")
 PAIRS = ((0, 1), (0, 2), (1, 2))
 EPS = 1e-6
 
@@ -128,18 +138,22 @@ def local_frame(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 class Stage2Model(nn.Module):
     def __init__(self, feature_dim: int, dim: int = 768, heads: int = 8, tau: float = 10.0,
                  ablate: str | None = None, pair_dim: int = 384, yaw_dim: int = 128,
-                 unit_m: float = 1.0, yaw_encoding: str = "degrees"):
+                 unit_m: float = 1.0, yaw_encoding: str = "degrees", geo_frame: str = "world"):
         super().__init__()
         if ablate not in (None, *ABLATIONS):
             raise UserError(f"unknown ablation {ablate!r}; choose one of {', '.join(ABLATIONS)}")
         if yaw_encoding not in YAW_ENCODINGS:
             raise UserError(f"unknown yaw encoding {yaw_encoding!r}; choose one of "
                             f"{', '.join(YAW_ENCODINGS)}")
+        if geo_frame not in GEO_FRAMES:
+            raise UserError(f"unknown geometry frame {geo_frame!r}; choose one of "
+                            f"{', '.join(GEO_FRAMES)}")
         self.feature_dim, self.dim, self.heads, self.tau = feature_dim, dim, heads, float(tau)
         self.ablate = ablate
         self.pair_dim, self.yaw_dim = pair_dim, yaw_dim
         self.unit_m = float(unit_m)
         self.yaw_encoding = yaw_encoding
+        self.geo_frame = geo_frame
         self.phi = nn.Linear(feature_dim, dim)
         self.self_att = Attention(dim, heads)
         self.self_norm = nn.LayerNorm(dim)
@@ -171,12 +185,20 @@ class Stage2Model(nn.Module):
         p = ref_positions
         p_init = (w.unsqueeze(-1) * p).sum(dim=1)
 
+        c, T = local_frame(p)
+        p_geo, p_init_in = p, p_init
+        if self.geo_frame == "local" and self.ablate != "loc":
+            # the positions as coordinates in the local frame that delta_local is read in, so
+            # "one more step along the walk" is a linear map from input to output, the same
+            # anywhere on the ship and in any heading
+            p_geo = (p - c.unsqueeze(1)) @ T
+            p_init_in = (((p_init - c).unsqueeze(1) @ T).squeeze(1)) * self.unit_m
         parts = [f_att]
         if self.ablate != "geo":
             # the pairs of the positions in metres: dx, dy, d scale, theta does not
-            g = self.psi_pair(pair_descriptors(p * self.unit_m))   # [N, 3, 384]
+            g = self.psi_pair(pair_descriptors(p_geo * self.unit_m))   # [N, 3, 384]
             parts.append(self.psi_geo(g.flatten(1)))
-        parts.append(p_init)
+        parts.append(p_init_in)
         if self.ablate != "azi":
             parts.append(self.psi_yaw(self.encode_yaw(azimuths)))
         delta = self.psi_reg(torch.cat(parts, dim=-1)) / self.unit_m   # metres -> normalized
@@ -185,7 +207,6 @@ class Stage2Model(nn.Module):
         if self.ablate == "loc":
             position = p_init + delta
         else:
-            c, T = local_frame(p)
             position = c + (T @ delta.unsqueeze(-1)).squeeze(-1)
         return position, p_init, w
 
@@ -199,7 +220,7 @@ class Stage2Model(nn.Module):
         return {"feature_dim": self.feature_dim, "dim": self.dim, "heads": self.heads,
                 "tau": self.tau, "ablate": self.ablate, "pair_dim": self.pair_dim,
                 "yaw_dim": self.yaw_dim, "unit_m": self.unit_m,
-                "yaw_encoding": self.yaw_encoding,
+                "yaw_encoding": self.yaw_encoding, "geo_frame": self.geo_frame,
                 "inputs": {"query_feature": ["N", self.feature_dim],
                            "ref_features": ["N", 3, self.feature_dim],
                            "ref_positions": ["N", 3, 2], "azimuths": ["N", 4]},
@@ -248,6 +269,6 @@ def load_stage2(models_dir: str | Path) -> Stage2Model:
     model = Stage2Model(int(cfg["feature_dim"]), int(cfg["dim"]), int(cfg["heads"]),
                         float(cfg["tau"]), cfg.get("ablate"), int(cfg.get("pair_dim", 384)),
                         int(cfg.get("yaw_dim", 128)), float(cfg.get("unit_m", 1.0)),
-                        cfg.get("yaw_encoding", "degrees"))
+                        cfg.get("yaw_encoding", "degrees"), cfg.get("geo_frame", "world"))
     model.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
     return model.eval()

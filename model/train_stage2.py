@@ -73,6 +73,11 @@ STAGE2_DEFAULTS = {
     # sincos: xhz 0.432 vs 0.439 m, closed loop 0.614 vs 0.630 m, val closed loop 0.662 vs
     # 0.669 m. (On the survey the crops' yaws are six fixed values, which both encode apart.)
     "yaw_encoding": "degrees",
+    # positions into psi_pair and psi_reg: "world" (the paper's ship coordinates) or "local"
+    # (stage2.Stage2Model: coordinates in the local frame delta_local is read in). Default:
+    # bench/stage2_seeds.py, demo vessel, 3 epochs, 6 seeds, world vs local: xhz 0.406 vs
+    # 0.385 m, closed loop 0.609 vs 0.546 m, val closed loop 0.685 vs 0.669 m (6 of 6 lower).
+    "geo_frame": "local",
     # look-alike r1 (beyond paper, off by default): a share of the retrieval r1s is replaced by
     # the most similar train crop on the query's deck `lookalike_m` metres away, as stage 1's
     # wrong top-1s are at test time (0.5-12 m along the deck); in training r1 is nearly always
@@ -213,7 +218,8 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
     torch.manual_seed(cfg["seed"])
     unit_m = norm.scale / 2.0 if cfg["lengths_in"] == "metres" else 1.0
     model = Stage2Model(feats.shape[1], cfg["dim"], cfg["heads"], cfg["tau"], cfg["ablate"],
-                        unit_m=unit_m, yaw_encoding=cfg["yaw_encoding"])
+                        unit_m=unit_m, yaw_encoding=cfg["yaw_encoding"],
+                        geo_frame=cfg["geo_frame"])
     views = tuple(cfg["view_offsets"])
     crop_desc, desc = desc, place_descriptors(desc, table.partners(views))   # retrieval
     sampler = TupleSampler(table, desc, norm, cfg)

@@ -23,9 +23,10 @@ def inputs(n=4, seed=0, positions=None):
             torch.rand(n, 4, generator=g) * 300)
 
 
-def small(ablate=None, yaw_encoding="degrees"):
+def small(ablate=None, yaw_encoding="degrees", geo_frame="world"):
     torch.manual_seed(0)
-    return Stage2Model(F, dim=48, heads=4, ablate=ablate, yaw_encoding=yaw_encoding).eval()
+    return Stage2Model(F, dim=48, heads=4, ablate=ablate, yaw_encoding=yaw_encoding,
+                       geo_frame=geo_frame).eval()
 
 
 def test_pair_descriptors_and_local_frame_follow_the_equations():
@@ -133,11 +134,13 @@ def test_loss_matches_the_paper():
     assert float(total) == pytest.approx(1.0 * l_abs + 0.2 * l_geo, abs=1e-5)
 
 
-@pytest.mark.parametrize("ablate,yaw_encoding", [(None, "degrees"), ("geo", "degrees"),
-                                                ("loc", "degrees"), ("azi", "degrees"),
-                                                (None, "sincos")])
-def test_stage2_onnx_matches_torch_including_degenerate_geometry(tmp_path, ablate, yaw_encoding):
-    m = small(ablate, yaw_encoding)
+@pytest.mark.parametrize("ablate,yaw_encoding,geo_frame",
+                         [(None, "degrees", "world"), ("geo", "degrees", "world"),
+                          ("loc", "degrees", "world"), ("azi", "degrees", "world"),
+                          (None, "sincos", "world"), (None, "degrees", "local")])
+def test_stage2_onnx_matches_torch_including_degenerate_geometry(tmp_path, ablate, yaw_encoding,
+                                                                 geo_frame):
+    m = small(ablate, yaw_encoding, geo_frame)
     path = tmp_path / "s2.onnx"
     torch.onnx.export(m, inputs(2), str(path), input_names=NAMES_IN, output_names=NAMES_OUT,
                       dynamic_axes={k: {0: "N"} for k in NAMES_IN + NAMES_OUT},
@@ -176,6 +179,41 @@ def test_unknown_yaw_encoding_is_refused():
     from proteus_edge.errors import UserError
     with pytest.raises(UserError, match="yaw encoding"):
         Stage2Model(F, dim=48, heads=4, yaw_encoding="radians")
+
+
+def test_local_geometry_frame_moves_with_the_references_and_world_does_not():
+    """With geo_frame "local" the network sees the positions only in the references' own frame:
+    turning, mirroring and shifting them (a rigid motion of the whole scene) moves the estimate
+    the same way. The paper's world coordinates see a different input and give a different
+    displacement."""
+    fq, fr, p, az = inputs(6, seed=7)
+    a = 0.7
+    rot = torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    mirror = torch.tensor([[1.0, 0.0], [0.0, -1.0]])
+    shift = torch.tensor([0.3, -0.2])
+    with torch.no_grad():
+        for m, equivariant in ((small(geo_frame="local"), True), (small(), False)):
+            for motion in (rot, mirror @ rot):
+                moved = m(fq, fr, p @ motion.T + shift, az)[0]
+                expected = m(fq, fr, p, az)[0] @ motion.T + shift
+                assert torch.allclose(moved, expected, atol=1e-5) == equivariant
+
+
+def test_local_geometry_frame_keeps_the_loc_ablation_global_and_is_saved(tmp_path):
+    """w/o Loc has no local frame, so it keeps the paper's inputs; a saved model keeps its frame;
+    an unknown frame is refused."""
+    from proteus_edge.errors import UserError
+    args = inputs()
+    with torch.no_grad():
+        assert torch.equal(small("loc", geo_frame="local")(*args)[0], small("loc")(*args)[0])
+    m = small(geo_frame="local")
+    save_stage2(m, tmp_path, {"min": [0.0, -80.0], "scale": 160.0})
+    back = load_stage2(tmp_path)
+    assert back.geo_frame == "local"
+    with torch.no_grad():
+        assert torch.allclose(m(*args)[0], back(*args)[0])
+    with pytest.raises(UserError, match="geometry frame"):
+        Stage2Model(F, dim=48, heads=4, geo_frame="ship")
 
 
 def test_save_load_roundtrip(tmp_path):

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import sys
+from functools import partial
 from pathlib import Path
 
 from proteus_edge.report import write_json
@@ -24,6 +25,9 @@ def register(sub) -> None:
     p.add_argument("--key", type=Path, help="ed25519 public key the bundle must be signed with")
     p.add_argument("--keep", type=int, default=3, help="releases to keep (default 3)")
     p.add_argument("--rollback", action="store_true", help="return to the previous release")
+    p.add_argument("--threads", type=int, default=1,
+                   help="ONNX Runtime threads the robot's runtime uses (config.toml [run] "
+                        "threads, default 1): the health check measures latency with them")
     p.add_argument("--no-health-check", action="store_true",
                    help="skip `proteus-edge selftest` after switching")
     p.add_argument("--remote-cmd", default="proteus-edge",
@@ -47,6 +51,8 @@ def run_flash(args) -> int:
 
     if not args.rollback and args.bundle is None:
         raise UserError("give a BUNDLE to flash, or --rollback")
+    if args.threads < 1:
+        raise UserError("--threads must be at least 1")
     log = (lambda s: print(s, file=sys.stderr))
     try:
         if args.host:
@@ -55,13 +61,15 @@ def run_flash(args) -> int:
             report = flash_remote(args.bundle, args.host, args.root or "/", args.key, args.keep,
                                   args.rollback, args.remote_cmd,
                                   [o for opt in args.ssh_option for o in ("-o", opt)],
-                                  health_check=not args.no_health_check)
+                                  health_check=not args.no_health_check,
+                                  threads=args.threads)
         elif args.rollback:
             report = fl.rollback(Path(args.root or "/"))
         else:
             report = fl.flash(args.bundle, Path(args.root or "/"), key=args.key, keep=args.keep,
                               health_check=None if args.no_health_check
-                              else fl.default_health_check, log=log)
+                              else partial(fl.default_health_check, threads=args.threads),
+                              log=log)
     except fl.FlashRolledBack as exc:
         _emit(args, exc.report)
         raise

@@ -159,9 +159,11 @@ def default_verify(path: Path, key: Path | None) -> None:
     load_bundle(path, key=key)
 
 
-def default_health_check(release: Path) -> tuple[bool, str]:
-    """Run `proteus-edge selftest` on the switched release, as the robot would at boot."""
-    cmd = [sys.executable, "-m", "proteus_edge", "selftest", "--bundle", str(release)]
+def default_health_check(release: Path, threads: int = 1) -> tuple[bool, str]:
+    """Run `proteus-edge selftest` on the switched release, as the robot would at boot, with
+    the ONNX Runtime threads its runtime uses (the latency budget holds for those)."""
+    cmd = [sys.executable, "-m", "proteus_edge", "selftest", "--bundle", str(release),
+           "--threads", str(threads)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     text = proc.stdout if proc.returncode == 0 else proc.stderr
     lines = (text.strip() or proc.stdout.strip() or proc.stderr.strip() or "no output").splitlines()

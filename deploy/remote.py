@@ -55,7 +55,8 @@ class Remote:
 
 def flash_remote(bundle: Path, host: str, root: str = "/", key: Path | None = None,
                  keep: int = 3, rollback: bool = False, remote_cmd: str = "proteus-edge",
-                 ssh_options: list[str] | None = None, health_check: bool = True) -> dict:
+                 ssh_options: list[str] | None = None, health_check: bool = True,
+                 threads: int = 1) -> dict:
     remote = Remote(host, ssh_options)
     base = f"{root.rstrip('/')}/opt/proteus-edge"
     argv = shlex.split(remote_cmd) + ["flash", "--json", "-", "--root", root]
@@ -76,6 +77,7 @@ def flash_remote(bundle: Path, host: str, root: str = "/", key: Path | None = No
             argv += ["--key", remote_key]
         if not health_check:
             argv.append("--no-health-check")
+        argv += ["--threads", str(threads)]
     proc = remote.run(argv)
     if not rollback:  # the release (or nothing) is installed now; drop the uploaded copy
         remote.run(["rm", "-rf", incoming] + ([f"{base}/.incoming/{rid}.pub"] if key else []),

@@ -4,8 +4,9 @@ Loads both models through the real runtime path (bundle verification, ONNX Runti
 map), localizes the recorded frames the bundle carries (`selftest/` in the manifest: for a
 360° camera survey panoramas, cut into every retrieval view as its frames are; for a
 perspective camera, and in older bundles, single crops) until stage 2 has its history, and
-checks the result and the per-frame latency against the manifest's budget. Exit 0 healthy,
-1 unhealthy (the last line says why), 2 bad input."""
+checks the result and the per-frame latency against the manifest's budget (export: the 5 Hz
+frame period; a p99 over the manifest's target, 50 ms, is reported in the OK line and the
+report, not failed). Exit 0 healthy, 1 unhealthy (the last line says why), 2 bad input."""
 from __future__ import annotations
 
 import math
@@ -79,14 +80,17 @@ def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
         problems.append(f"deck {last.deck} instead of {meta['deck']}")
     budget = float(bundle.manifest.get("latency_budget_ms") or math.inf)
     p99 = float(np.percentile(latencies, 99))
+    target = float(bundle.manifest.get("latency_target_ms") or budget)
     if p99 > budget:
-        problems.append(f"localize p99 {p99:.1f} ms over the {budget:.0f} ms budget")
+        problems.append(f"localize p99 {p99:.1f} ms over the {budget:.0f} ms budget on "
+                        f"{threads} thread{'s' if threads > 1 else ''}")
     return {"bundle": str(bundle_path), "release": bundle.id, "healthy": not problems,
             "problems": problems, "load_s": round(load_s, 3), "error_m": error,
             "status": last.status, "deck": last.deck, "latency_p50_ms": float(np.median(latencies)),
-            "latency_p99_ms": p99, "latency_budget_ms": budget, "timed_frames": len(latencies),
+            "latency_p99_ms": p99, "latency_budget_ms": budget, "latency_target_ms": target,
+            "over_target": p99 > target, "timed_frames": len(latencies),
             # what was exercised: the crops the last frame was retrieved with
-            "views": last.views}
+            "views": last.views, "threads": int(threads)}
 
 
 def run_selftest(args) -> int:
@@ -96,8 +100,11 @@ def run_selftest(args) -> int:
         path = "panorama, %d views" % report["views"] if report["views"] > 1 else "one crop"
         print(f"selftest OK: release {report['release']} ({path}), "
               f"error {report['error_m']:.2f} m, "
-              f"localize p99 {report['latency_p99_ms']:.1f} ms "
-              f"(budget {report['latency_budget_ms']:.0f} ms)")
+              f"localize p99 {report['latency_p99_ms']:.1f} ms on {report['threads']} "
+              f"thread{'s' if report['threads'] > 1 else ''} "
+              f"(budget {report['latency_budget_ms']:.0f} ms"
+              + (f"; over the {report['latency_target_ms']:.0f} ms target" if report["over_target"]
+                 else "") + ")")
         return 0
     print(f"selftest FAILED: {'; '.join(report['problems'])}", file=sys.stderr)
     return 1

@@ -172,7 +172,8 @@ class Localizer:
         self._camera_crops: dict[tuple[int, int], object] = {}
 
         # --- ONNX Runtime sessions (one thread by default: the edge's one core)
-        opts = session_options(threads)
+        self.threads = max(1, int(threads))
+        opts = session_options(self.threads)
         try:
             self.stage1 = ort.InferenceSession(str(bundle.file("stage1.onnx")), opts,
                                                providers=["CPUExecutionProvider"])

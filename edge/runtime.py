@@ -342,6 +342,7 @@ class Runtime:
         report = {
             "bundle": str(self.localizer.bundle.path), "bundle_id": self.bundle_id,
             "source": self.source.spec, "rate_hz": self.rate,
+            "threads": self.localizer.threads,
             "speed": "max" if self.speed is None else self.speed,
             "processed": s.processed, "dropped_stale": s.dropped_stale, "failed": s.failed,
             "camera_gaps": s.gaps, "source_stats": self.source.stats.to_dict(),

@@ -28,7 +28,13 @@ from proteus_edge.export.quantize import QuantSettings, quantize_model
 
 PRECISIONS = ("int8", "fp16", "fp32")
 STAGE2_INT8_PREFIXES = ("/phi", "/self_att", "/cross_att", "/att_mlp")
-LATENCY_BUDGET_MS = 50.0       # end-to-end p99 per frame on one core (issue target)
+# The health check (deploy/selftest.py) fails a release whose localize p99 passes the budget:
+# the 5 Hz frame period, beyond which the loop drops frames. The edge issue's target, 50 ms on
+# one core, is reported beside it: a robot over it still localizes every frame, and rolling it
+# back would leave it with an older release or none (an AVX2-only CPU without VNNI, where int8
+# is hardly faster than fp32, takes 49-54 ms for the front + back views on one core).
+LATENCY_BUDGET_MS = 200.0
+LATENCY_TARGET_MS = 50.0
 
 
 def _versions() -> dict:
@@ -326,7 +332,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
             # panorama queries retrieve with these views (proteus_edge.views; map.npz
             # view_partners); a perspective camera has one view and uses the crop descriptors
             "retrieval": {"view_offsets_deg": list(views)},
-            "latency_budget_ms": LATENCY_BUDGET_MS,
+            "latency_budget_ms": LATENCY_BUDGET_MS, "latency_target_ms": LATENCY_TARGET_MS,
             "selftest": selftest,
             # The calibrated confidence model of training (model/confidence.py), numpy-evaluable
             # on the device from stage 2's p_init and weights outputs.

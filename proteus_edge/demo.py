@@ -100,7 +100,7 @@ class Steps:
 # descriptor, shared by training, eval, export and the edge.
 STEP_CODE = {"sim": ("sim", "calib"), "train": ("model", "edge", "calib", "views.py"),
              "eval": ("model", "edge", "calib", "views.py"),
-             "export": ("export", "model", "edge", "calib", "views.py")}
+             "export": ("export", "model", "edge", "calib", "views.py", "ort_session.py")}
 
 
 def package_dir(part: str) -> Path:

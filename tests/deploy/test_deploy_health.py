@@ -2,6 +2,7 @@
 recorded frames (ONNX Runtime, the edge Localizer), and an automatic rollback when it fails."""
 import json
 import sys
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -10,14 +11,16 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "edge"))
 from edge_testkit import build_bundle, crop_for_map, pano_image, truth_xy  # noqa: E402
 
-from proteus_edge.deploy.flash import FlashRolledBack, Layout, flash  # noqa: E402
+from proteus_edge.deploy.flash import (FlashRolledBack, Layout, default_health_check,  # noqa: E402
+                                       flash)
 from proteus_edge.deploy.selftest import selftest  # noqa: E402
 from proteus_edge.export.bundle import write_manifest  # noqa: E402
 
 N = 8
 
 
-def real_bundle(out: Path, budget_ms: float, kind: str = "crop") -> Path:
+def real_bundle(out: Path, budget_ms: float, kind: str = "crop",
+                target_ms: float | None = None) -> Path:
     """The edge test bundle plus three recorded frames for selftest and a latency budget:
     `kind` "pano" records the panoramas (a bundle retrieving with front and back views, as the
     export writes for a survey with panoramas), "crop" the yaw-0 crops (one view)."""
@@ -35,6 +38,8 @@ def real_bundle(out: Path, budget_ms: float, kind: str = "crop") -> Path:
     manifest = json.loads((out / "manifest.json").read_text())
     manifest.pop("files")
     manifest.update(selftest=frames, latency_budget_ms=budget_ms)
+    if target_ms is not None:
+        manifest["latency_target_ms"] = target_ms
     write_manifest(out, manifest)
     return out
 
@@ -49,12 +54,33 @@ def test_selftest_localizes_the_recorded_frames(tmp_path, kind, views):
     assert report["views"] == views
 
 
+def test_the_health_check_runs_with_the_robots_threads(tmp_path):
+    """flash --threads: the robot's runtime threads, which the latency budget is judged on."""
+    report = flash(real_bundle(tmp_path / "b", budget_ms=1000.0), tmp_path / "robot",
+                   health_check=partial(default_health_check, threads=2))
+    assert report["health_check"]["ok"]
+    assert "on 2 threads" in report["health_check"]["message"]
+    assert selftest(tmp_path / "b", repeat=3, threads=2)["threads"] == 2
+
+
+def test_a_p99_over_the_target_but_within_the_budget_is_reported_not_failed(tmp_path):
+    """The budget is the frame period (the loop would drop frames); the target is the edge's
+    50 ms goal: a robot over it still localizes every frame, so the release stays."""
+    report = flash(real_bundle(tmp_path / "b", budget_ms=1000.0, target_ms=0.001),
+                   tmp_path / "robot")
+    assert report["health_check"]["ok"] and report["current"] == report["release"]
+    assert "over the 0 ms target" in report["health_check"]["message"]
+    within = selftest(real_bundle(tmp_path / "c", budget_ms=1000.0, target_ms=1000.0), repeat=3)
+    assert within["healthy"] and not within["over_target"]
+
+
 def test_flash_rolls_back_when_selftest_fails(tmp_path):
     root = tmp_path / "robot"
     good = flash(real_bundle(tmp_path / "good", budget_ms=1000.0), root)
     assert good["health_check"]["ok"] and "selftest OK" in good["health_check"]["message"]
     # A budget no machine meets: the real selftest fails on latency after the switch.
-    with pytest.raises(FlashRolledBack, match=r"localize p99 .* over the 0 ms budget") as err:
+    with pytest.raises(FlashRolledBack,
+                       match=r"localize p99 .* over the 0 ms budget on 1 thread") as err:
         flash(real_bundle(tmp_path / "slow", budget_ms=0.001), root)
     assert err.value.report["rolled_back"]
     layout = Layout(root)

@@ -2,7 +2,8 @@
 
 Settings are explicit because depthwise nets like EfficientNet-Lite lose accuracy with careless
 ones: per-channel vs per-tensor weights, the calibration method, `reduce_range` (7-bit weights,
-the default: see `QuantSettings.reduce_range`) and the nodes kept in float are all options; bench/quant_ablation.py measures what each costs.
+the default: see `QuantSettings.reduce_range`) and the nodes kept in float are all options;
+bench/quant_ablation.py measures what each costs.
 
 Calibration is run here rather than inside `quantize_static`, for two reasons measured on the
 demo vessel: ORT's histogram calibrators (entropy, percentile) keep every activation of every
@@ -50,10 +51,10 @@ class QuantSettings:
     # are slower. 7-bit weights cannot saturate: the same numbers everywhere at full speed.
     # The figures above were measured on a VNNI machine with 8-bit weights. On an AVX2-only
     # AMD EPYC, demo vessel, stage 1 of a fresh `make demo` (export --json; /tmp probe of 48
-    # crops): 8-bit R@1 81.4 vs fp32 76.8, descriptor cosine to fp32 0.994 (0.999 with the
+    # crops): 8-bit R@1 81.4 vs fp32 76.8, mean descriptor cosine to fp32 0.994 (0.999 with the
     # exact kernels, 27.8 ms instead of 22.9), stage-2 feature error 47 % (16 % exact); 7-bit
-    # R@1 79.9, cosine 0.998 with either kernel (identical outputs), feature error 25 %, 23.0 ms,
-    # stage 2 int8 -0.03 %.
+    # R@1 79.9, mean cosine 0.998 with either kernel (identical outputs), feature error 25 %,
+    # 23.0 ms, stage 2 int8 -0.03 %.
     reduce_range: bool = True
     exclude: tuple[str, ...] = ()          # node names (or name prefixes) kept in float
     exclude_op_types: tuple[str, ...] = ()  # e.g. ("Sigmoid",)

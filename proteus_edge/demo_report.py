@@ -134,7 +134,8 @@ def write_report(out: Path, vessel: Path, times: dict, skipped: list, wall_s: fl
     run, run_max = _load(out / "run.json") or {}, _load(out / "run-max.json") or {}
     serial_rx, export = _load(out / "serial.json") or {}, _load(out / "export.json") or {}
     sim = _load(out / "sim.json") or {}
-    latency = {"threads": run.get("threads"), "stages_5hz": run.get("stages"), "e2e_p50_ms": run.get("e2e_p50_ms"),
+    latency = {"threads": run.get("threads"), "stages_5hz": run.get("stages"),
+               "e2e_p50_ms": run.get("e2e_p50_ms"),
                "e2e_p99_ms": run.get("e2e_p99_ms"), "max_speed_fps": run_max.get("throughput_fps"),
                "max_speed_e2e_p50_ms": run_max.get("e2e_p50_ms"),
                "peak_rss_mb": max(run.get("peak_rss_mb") or 0, run_max.get("peak_rss_mb") or 0)}
@@ -196,7 +197,8 @@ def write_report(out: Path, vessel: Path, times: dict, skipped: list, wall_s: fl
                       f"{a['max_m']:.3f} |" for st, a in by_status.items()]
             lines += [""]
         threads = run.get("threads", 1)
-        lines += [f"## Latency ({threads} thread{'s' if threads > 1 else ''}, int8)", "", "| stage | p50 ms | p99 ms |", "|---|---|---|"]
+        lines += [f"## Latency ({threads} thread{'s' if threads > 1 else ''}, int8)", "",
+                  "| stage | p50 ms | p99 ms |", "|---|---|---|"]
         for k, v in (run.get("stages") or {}).items():
             if v.get("p50_ms") is not None:
                 lines.append(f"| {k} | {v['p50_ms']:.2f} | {v['p99_ms']:.2f} |")

@@ -3,9 +3,10 @@
 int8 on x86 CPUs without VNNI: ONNX Runtime's fast U8S8 kernel adds each pair of u8 x s8
 products in 16 bits (vpmaddubsw), which saturates when both factors are large; CPUs with VNNI,
 and ARM, add them exactly. The same int8 model then gives other numbers on an AVX2-only robot
-than on the machine where export validated it. On an AVX2-only AMD EPYC the demo's stage-1
-descriptors fell to a cosine of 0.987 with fp32 (0.998 exact), and the tiny preset's int8 export
-lost 12 points of R@1. Two guards, so a bundle computes the same numbers on every CPU:
+than on the machine where export validated it. On an AVX2-only AMD EPYC the lowest cosine of
+the demo's stage-1 descriptors with fp32 fell to 0.987 (0.998 with the exact kernels), and the
+tiny preset's int8 export lost 12 points of R@1. Two guards, so a bundle computes the same
+numbers on every CPU:
 - export quantizes weights to 7 bits (export/quantize.py), so no pair can saturate;
 - here, `session.x64quantprecision` = 1 makes ONNX Runtime use its exact kernels on such CPUs,
   for any model (an 8-bit-weight bundle, a user's own int8 stage 1)."""

@@ -186,7 +186,7 @@ class Localizer:
 
         # --- the map: precomputed once, float32 normalized matrix for one matmul per frame
         self._load_map()
-        limit_blas_threads(threads)
+        limit_blas_threads(self.threads)
 
         # --- per-frame buffers, allocated once
         h, w = self.spec0.height, self.spec0.width

@@ -31,8 +31,9 @@ STAGE2_INT8_PREFIXES = ("/phi", "/self_att", "/cross_att", "/att_mlp")
 # The health check (deploy/selftest.py) fails a release whose localize p99 passes the budget:
 # the 5 Hz frame period, beyond which the loop drops frames. The edge issue's target, 50 ms on
 # one core, is reported beside it: a robot over it still localizes every frame, and rolling it
-# back would leave it with an older release or none (an AVX2-only CPU without VNNI, where int8
-# is hardly faster than fp32, takes 49-54 ms for the front + back views on one core).
+# back would leave it with an older release or none (on an AVX2-only CPU without VNNI, where
+# int8 is hardly faster than fp32, `proteus-edge selftest` on the demo bundle with its front +
+# back views gave p50 49-50 ms, p99 53-57 ms on one core).
 LATENCY_BUDGET_MS = 200.0
 LATENCY_TARGET_MS = 50.0
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from proteus_edge.errors import UserError
+from proteus_edge.ort_session import session_options
 
 
 def _dims(value_info) -> list:
@@ -56,7 +57,8 @@ def validate_stage1_onnx(path: Path, input_size: tuple[int, int] | None,
             raise UserError(f"{path}: output {name!r} has shape {outputs[name]}, needs [N,{name[0].upper()}]")
     info = {"inputs": {"image": dims}, "outputs": outputs}
     if samples is not None:
-        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        sess = ort.InferenceSession(str(path), session_options(),
+                                    providers=["CPUExecutionProvider"])
         try:
             desc, feat = sess.run(["descriptor", "feature"], {"image": samples.astype(np.float32)})
         except Exception as exc:

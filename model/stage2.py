@@ -185,9 +185,10 @@ class Stage2Model(nn.Module):
         p = ref_positions
         p_init = (w.unsqueeze(-1) * p).sum(dim=1)
 
-        c, T = local_frame(p)
+        # w/o Loc has no local frame: it neither builds one nor reads its inputs in one
+        c, T = local_frame(p) if self.ablate != "loc" else (None, None)
         p_geo, p_init_in = p, p_init
-        if self.geo_frame == "local" and self.ablate != "loc":
+        if self.geo_frame == "local" and T is not None:
             # the positions as coordinates in the local frame that delta_local is read in, so
             # "one more step along the walk" is a linear map from input to output, the same
             # anywhere on the ship and in any heading

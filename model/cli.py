@@ -43,6 +43,12 @@ def register(sub) -> None:
     p.add_argument("--history-noise", type=float,
                    help="scale (m) of the offset put on the previous-frame positions in training "
                         "(default 2; 0 = the paper's true history)")
+    p.add_argument("--history-jitter", type=float, metavar="SHARE",
+                   help="per-frame jitter on top of that offset, as a share of its scale "
+                        "(default 0: both previous frames move alike)")
+    p.add_argument("--rollout-share", type=float, metavar="SHARE",
+                   help="with --history rollout: share of training tuples whose history carries "
+                        "the model's own closed-loop errors (default 0.8; the rest get the noise)")
     p.add_argument("--yaw-encoding", choices=("degrees", "sincos"),
                    help="azimuths into stage 2's psi_yaw: the paper's degrees, or sin and cos "
                         "(359 and 1 degrees are neighbours)")
@@ -101,6 +107,8 @@ def _train(args: argparse.Namespace) -> int:
     s2 = {"ablate": args.ablate, "seed": args.seed}
     for key, val in (("epochs", args.epochs), ("lr", args.lr), ("r1_source", args.r1_source),
                      ("history_noise", args.history_noise), ("history", args.history),
+                     ("history_jitter", args.history_jitter),
+                     ("rollout_share", args.rollout_share),
                      ("view_offsets", args.views), ("yaw_encoding", args.yaw_encoding),
                      ("geo_frame", args.geo_frame),
                      ("r1_lookalike", args.r1_lookalike),

@@ -45,6 +45,9 @@ STAGE2_DEFAULTS = {
     # (true-history xhz 0.37 / 0.55 / 0.77 m); with metre lengths 1 / 2 / 3 m gave closed loop
     # 1.37 / 1.20 / 1.19 m, xhz 0.46 / 0.62 / 0.77 m (3 seeds)
     "r1_source": "retrieval", "topk": 5, "r1_random": 0.2, "history_noise": 2.0, "seed": 0,
+    # the per-frame jitter of that noise, as a share of its scale (0: the offset alone, so the
+    # history's own step stays exact; see "history" below for the measurements)
+    "history_jitter": 0.0,
     # the best epoch by the val split walked as on the device ("closed-loop") or with the
     # paper's true history ("true-history")
     "select_on": "closed-loop",
@@ -56,7 +59,12 @@ STAGE2_DEFAULTS = {
     # 1.20 m [1.19, 1.22], xhz 0.57 vs 0.62 m; val closed loop 0.89 / 0.90 vs 0.93 / 0.99 m
     # (seeds 0, 1); +7 s of training. With normalized lengths it did not help (1.45 vs 1.32 m).
     # r1_source "tracker" (1.17 m with rollout) and rollout_share 1.0 (1.21 m) were no better.
-    "history": "rollout", "rollout_share": 0.5,
+    # Session 16, 6 seeds on its demo stage 1 (bench/stage2_seeds.py, xhz / closed loop test /
+    # val): jitter 0.25 and share 0.5 (the old default) 0.383 / 0.546 / 0.663 m; jitter 0 and
+    # share 0.8 (the default) 0.373 / 0.529 / 0.629 m, test lower on 5 seeds, val on 6; share
+    # 1.0 (jitter 0.05) 0.273 / 0.500 / 0.585 m, but the last quarter of the test walk up to
+    # 1.62x the first (#3 asks for at most 1.5x; 0.48-0.62x at the default).
+    "history": "rollout", "rollout_share": 0.8,
     # CPU default: an epoch is a random subset of this many tuples (bounded time on 2 cores);
     # None = every tuple every epoch, as the paper.
     "tuples_per_epoch": 1600,
@@ -169,16 +177,18 @@ class TupleSampler:
         return retr
 
 
-def make_batch(table, feats, norm, q, r1, r2, r3, noise_m=0.0, rng=None, hist_err=None):
+def make_batch(table, feats, norm, q, r1, r2, r3, noise_m=0.0, rng=None, hist_err=None,
+               jitter_sd=0.0):
     xy = table.xy
     true_hist = hist = np.stack([xy[r2], xy[r3]], axis=1)
     if noise_m > 0:
         # A closed-loop history is the system's own estimates: off by a common offset that
-        # varies slowly (both frames alike), plus a little jitter. Each tuple draws its own
-        # scale in [0, noise_m], so clean and badly-off histories are both seen.
+        # varies slowly (both frames alike), plus a little jitter (`jitter_sd` of the offset's
+        # scale, per frame). Each tuple draws its own scale in [0, noise_m], so clean and
+        # badly-off histories are both seen.
         scale = rng.uniform(0, noise_m, (len(hist), 1, 1))
         offset = rng.normal(0, 1, (len(hist), 1, 2))
-        jitter = rng.normal(0, 0.25, hist.shape)
+        jitter = rng.normal(0, jitter_sd, hist.shape)
         hist = hist + scale * (offset + jitter)
     if hist_err is not None:    # the model's own closed-loop errors where given (not NaN)
         own = np.isfinite(hist_err).all(axis=(1, 2))
@@ -214,6 +224,10 @@ def predict(model, table, feats, norm, q, r1, r2, r3, batch=256) -> np.ndarray:
 def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: CoordNorm,
                  cfg: dict, log=print) -> tuple[Stage2Model, dict]:
     cfg = STAGE2_DEFAULTS | {k: v for k, v in cfg.items() if v is not None or k in ("ablate", "tuples_per_epoch")}
+    if not 0.0 <= cfg["rollout_share"] <= 1.0:
+        raise UserError(f"--rollout-share {cfg['rollout_share']}: give a share in [0, 1]")
+    if cfg["history_jitter"] < 0:
+        raise UserError(f"--history-jitter {cfg['history_jitter']}: give a share of 0 or more")
     rng = np.random.default_rng(cfg["seed"])
     torch.manual_seed(cfg["seed"])
     unit_m = norm.scale / 2.0 if cfg["lengths_in"] == "metres" else 1.0
@@ -267,7 +281,8 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
                 hist_err[rng.random(len(sel)) >= cfg["rollout_share"]] = np.nan
             fq, fr, pr, az, gt = make_batch(table, feats, norm, sampler.q[sel], r1,
                                             sampler.r2[sel], sampler.r3[sel],
-                                            cfg["history_noise"], rng, hist_err)
+                                            cfg["history_noise"], rng, hist_err,
+                                            cfg["history_jitter"])
             pred, _, _ = model(fq, fr, pr, az)
             loss, _ = stage2_loss(pred, gt, pr, cfg["lambda_abs"], cfg["lambda_geo"],
                                   cfg["lambda_cons"], cfg["rho"])

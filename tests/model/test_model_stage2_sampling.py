@@ -115,9 +115,33 @@ def test_lookalike_r1_is_a_same_deck_place_metres_away_and_off_by_default():
 
 @pytest.mark.parametrize("cfg, message", [
     ({"r1_lookalike": 1.5}, "share in \\[0, 1\\]"), ({"r1_lookalike": -0.1}, "share in"),
-    ({"r1_lookalike": 0.2, "r1_source": "tracker"}, "needs --r1-source retrieval, not tracker")])
-def test_a_lookalike_share_out_of_range_or_without_retrieval_r1_is_refused(cfg, message):
+    ({"r1_lookalike": 0.2, "r1_source": "tracker"}, "needs --r1-source retrieval, not tracker"),
+    ({"rollout_share": 1.2}, "--rollout-share 1.2: give a share in \\[0, 1\\]"),
+    ({"history_jitter": -0.1}, "--history-jitter -0.1: give a share of 0 or more")])
+def test_a_share_out_of_range_or_a_lookalike_without_retrieval_r1_is_refused(cfg, message):
     table = walk_table()
     feats = np.zeros((len(table), F), np.float32)
     with pytest.raises(UserError, match=message):
         train_stage2(table, np.eye(len(table)), feats, CoordNorm.fit(table.xy), cfg)
+
+
+def test_history_noise_moves_both_frames_alike_up_to_the_jitter():
+    table = walk_table()
+    feats = np.zeros((len(table), F), np.float32)
+    norm = CoordNorm.fit(table.xy)
+    q, r1, r2, r3 = np.arange(8, 16), np.arange(0, 8), np.arange(6, 14), np.arange(4, 12)
+    true_step = table.xy[r2] - table.xy[r3]
+
+    def history(jitter_sd):
+        _, _, pr, _, _ = make_batch(table, feats, norm, q, r1, r2, r3, noise_m=2.0,
+                                    rng=np.random.default_rng(7), jitter_sd=jitter_sd)
+        return norm.denormalize(pr[:, 1:].numpy().reshape(-1, 2)).reshape(len(q), 2, 2)
+
+    still = history(0.0)
+    assert np.abs(still[:, 0] - table.xy[r2]).max() > 0.05           # moved...
+    assert np.allclose(still[:, 0] - still[:, 1], true_step, atol=1e-4)   # ...by one offset
+    shaken = history(0.25)
+    step_err = np.linalg.norm(shaken[:, 0] - shaken[:, 1] - true_step, axis=1)
+    assert step_err.max() > 0.05
+    # the same draws: the per-frame part grows in proportion to jitter_sd, the offset stays
+    assert np.allclose(history(0.5) - still, 2 * (shaken - still), atol=1e-3)

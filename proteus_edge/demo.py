@@ -41,9 +41,9 @@ PRESETS = {
                        "--epochs", "4"],
              # About 35 test queries: one query is ~3 points of R@1, so the default 1-point
              # int8 tolerance is below what this vessel can measure. One query whose int8 top-1
-             # flips to a look-alike 50 m away moves the stage-2 mean over the decks by +17 % (the
-             # earlier history default) to +27 % (session 16's, whose own closed-loop
-             # errors on this vessel average 26 m, so it leans on the reference), hence 50 %.
+             # flips to a look-alike 50 m away moves the stage-2 mean over the decks by +17 %
+             # (the earlier history default) to +27 % (session 16's, whose own closed-loop
+             # errors on this vessel average 26 m, so it leans on the reference): hence 50 %.
              "export": ["--calib-images", "64", "--tol-r1", "10", "--tol-stage2", "50"],
              "run_speed": "4"},
 }

@@ -96,6 +96,12 @@ LOOKALIKE_SEARCH = 60      # a look-alike r1 is sought among a query's best this
 PAPER_SCHEDULE = {"epochs": 300, "lr": 2e-5, "warmup_frac": 0.1, "tuples_per_epoch": None}
 
 
+def check_share(flag: str, value: float) -> None:
+    """A share option must lie in [0, 1]; the error names the flag."""
+    if not 0.0 <= value <= 1.0:
+        raise UserError(f"{flag} {value}: give a share in [0, 1]")
+
+
 def history_rows(table: CropTable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For every row: rows of the same scene and yaw at t-1, t-2, t-3 (-1 where missing)."""
     lut = table.lookup()
@@ -140,8 +146,7 @@ class TupleSampler:
         """The most similar database crop on each query's deck `lookalike_m` away, searched
         among its LOOKALIKE_SEARCH best."""
         cfg, table = self.cfg, self.table
-        if not 0.0 <= cfg["r1_lookalike"] <= 1.0:
-            raise UserError(f"--r1-lookalike {cfg['r1_lookalike']}: give a share in [0, 1]")
+        check_share("--r1-lookalike", cfg["r1_lookalike"])
         if cfg["r1_source"] != "retrieval":     # r1() returns before the swap for the others
             raise UserError(f"--r1-lookalike replaces retrieval r1s: it needs --r1-source "
                             f"retrieval, not {cfg['r1_source']}")
@@ -224,8 +229,7 @@ def predict(model, table, feats, norm, q, r1, r2, r3, batch=256) -> np.ndarray:
 def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: CoordNorm,
                  cfg: dict, log=print) -> tuple[Stage2Model, dict]:
     cfg = STAGE2_DEFAULTS | {k: v for k, v in cfg.items() if v is not None or k in ("ablate", "tuples_per_epoch")}
-    if not 0.0 <= cfg["rollout_share"] <= 1.0:
-        raise UserError(f"--rollout-share {cfg['rollout_share']}: give a share in [0, 1]")
+    check_share("--rollout-share", cfg["rollout_share"])
     if cfg["history_jitter"] < 0:
         raise UserError(f"--history-jitter {cfg['history_jitter']}: give a share of 0 or more")
     rng = np.random.default_rng(cfg["seed"])

@@ -118,6 +118,7 @@ class LocalizerConfig:
     doubt_confidence: float = TrackerConfig.doubt_confidence
     ref_gate_m: float = TrackerConfig.ref_gate_m
     ref_gate_frames: int = TrackerConfig.ref_gate_frames
+    ref_gate_hold: bool = TrackerConfig.ref_gate_hold
     ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
     # retrieve a panorama with its boresight crop alone, as a perspective camera does: one
     # stage-1 pass per frame instead of one per view, for a board that cannot afford the views

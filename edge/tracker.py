@@ -20,10 +20,11 @@ honest, with rules a robotics engineer can read and tune (numpy only; the edge r
   look-alike is clearly better) instead of throwing it onto the other deck.
 - reference: the best top-K reference on the held deck. (`rerank`, off by default: among those
   within `sim_slack` of the best, the one nearest the track's constant-velocity prediction.)
-  The reference gate (`ref_gate_m`): when the best one lies farther than `ref_gate_m` from the
-  prediction, the best-ranked agreeing reference within `ref_gate_m` of it is taken instead,
-  for at most `ref_gate_frames` frames in a row (then the ranking stands, so a track that went
-  wrong is pulled back by retrieval).
+  The reference gate (`ref_gate_m`, on by default since session 17): when the best one lies
+  farther than `ref_gate_m` from the prediction, the best-ranked agreeing reference within
+  `ref_gate_m` of it is taken instead, for at most `ref_gate_frames` frames in a row; then the
+  ranking stands (`ref_gate_hold`: until the best agrees with the prediction again), so a
+  track that went wrong is pulled back by retrieval.
 - consistency: no top-K reference on the held deck within `gate_m` of the prediction and within
   `sim_slack` of the best similarity -> the frame disagrees with the track ("coasting": stage 2 still
   runs on the best reference, the estimate is flagged as not confirmed); after `reset_frames`
@@ -91,12 +92,24 @@ class TrackerConfig:
     # The reference gate (0: off). The top-K references are near ties (top-1 to top-5 cosine
     # 0.002 apart, median, demo vessel), so which of them ranks first is close to chance, and
     # in a corridor of identical door modules it is now and then a module or three away.
-    # Off by default, measured on the demo vessel (closed-loop stage-2 mean, 3 stage-2 seeds,
-    # a scratch comparison): at 1 m and 2 frames the survey's test split goes 0.642 -> 0.468 m,
-    # but its val split 0.663 -> 0.688 m (worse on every seed; the engine room, where the
-    # track is often the one that is off), and the inspection runs stay at 2.6 m.
-    ref_gate_m: float = 0.0         # best reference this far from the prediction: look for another
-    ref_gate_frames: int = 2        # frames in a row the gate may overrule the ranking
+    # When the best reference lies farther than `ref_gate_m` from the track's prediction, an
+    # agreeing one within `ref_gate_m` of it is taken for at most `ref_gate_frames` frames;
+    # then the ranking stands, and with `ref_gate_hold` the gate stays shut until the best
+    # reference agrees with the prediction again, so a retrieval that keeps contradicting the
+    # track wins every frame (a track that is off, or off the map, is not held there).
+    # Measured on the demo vessel (`bench/stage2_seeds.py --seeds 6` on session 16's demo stage
+    # 1; closed-loop stage-2 mean, survey test / val, and the inspection runs): off 0.529 /
+    # 0.629 / 2.457 m, closed loop 1.42x the paper protocol's; 0.5 m, 1 frame, hold 0.392 /
+    # 0.632 / 2.449 m, 1.04x (test lower on 6 of 6 seeds, val on 2; stage 2 trains on walks
+    # with the gate too, and eval alone gives 0.409 / 0.631 / 2.444 m). On the same models,
+    # eval alone: 1 m, 1 frame, hold 0.399 / 0.635 / 2.432 m; 1 m, 2 frames, no hold (the gate
+    # before session 17) 0.402 / 0.652 m, where the tracker's reference walked alone (0.386 m)
+    # beats stage 2 on 4 seeds of 6. Val, where defaults are chosen, is even (+0.003 m): the
+    # gate shortens the error on mapped frames, where look-alike modules flip the top-1, and
+    # lengthens it a little off the map; the inspection runs, walks of their own, gain a little.
+    ref_gate_m: float = 0.5         # best reference this far from the prediction: look for another
+    ref_gate_frames: int = 1        # frames in a row the gate may overrule the ranking
+    ref_gate_hold: bool = True      # after it, no gate until the best agrees with the track
 
 
 class DeckVote:
@@ -160,6 +173,7 @@ class Tracker:
             maxlen=max(1, self.config.doubt_frames))
         self.misses = 0             # disagreeing frames in a row
         self.gated = 0              # frames in a row the reference gate overruled the ranking
+        self.gate_closed = False    # ref_gate_hold: the ranking was forced, the gate waits
         self._forget_deck()
 
     def _forget_deck(self) -> None:
@@ -172,6 +186,7 @@ class Tracker:
         self.history.clear()
         self.misses = 0
         self.gated = 0
+        self.gate_closed = False
 
     def hint(self, deck: int | None) -> None:
         self.deck_vote.hint(deck)
@@ -281,8 +296,12 @@ class Tracker:
         """The reference gate: `cands` best first, `near` those that agree with the track."""
         cfg = self.config
         d = np.linalg.norm(self.positions[cands] - pred, axis=1)
-        if d[0] <= cfg.ref_gate_m or self.gated >= cfg.ref_gate_frames:
+        if d[0] <= cfg.ref_gate_m:
+            self.gated, self.gate_closed = 0, False     # retrieval agrees with the track
+            return int(cands[0])
+        if self.gated >= cfg.ref_gate_frames or self.gate_closed:
             self.gated = 0          # the ranking stands
+            self.gate_closed = cfg.ref_gate_hold
             return int(cands[0])
         close = np.flatnonzero(near & (d <= cfg.ref_gate_m))
         if not len(close):

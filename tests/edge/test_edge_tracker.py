@@ -246,8 +246,32 @@ def test_reference_gate_keeps_the_track_through_a_look_alike_module_for_a_few_fr
         step(tr, [i])
     assert step(tr, [3, 4], [0.90, 0.89]).ref == 3
     assert step(tr, [7, 8], [0.90, 0.89]).ref == 7   # 3 m and 4 m from x = 4: none to prefer
-    # off (the default of TrackerConfig when ref_gate_m is 0): the best reference
+    # off (ref_gate_m 0): the best reference
     tr = Tracker(POS, DECK, TrackerConfig(gate_m=5.0, ref_gate_m=0.0))
     for i in (0, 1, 2):
         step(tr, [i])
     assert step(tr, [6, 3], [0.90, 0.89]).ref == 6
+
+
+def test_reference_gate_holds_off_while_retrieval_keeps_contradicting_the_track():
+    def walk(tr, x, top):
+        """One frame at x metres: the tracker picks from `top` (near ties), and the track
+        follows the truth (a stage 2 that got it right), so only the gate's choice is tested."""
+        sel = tr.select(np.asarray(top), np.asarray([0.90, 0.89][:len(top)]))
+        tr.update(FEAT, POS[x], 0.0)
+        return sel.ref
+
+    def refs(hold):
+        tr = Tracker(POS, DECK, TrackerConfig(gate_m=5.0, ref_gate_m=1.0, ref_gate_frames=1,
+                                              ref_gate_hold=hold))
+        for x in (0, 1, 2):
+            walk(tr, x, [x])
+        return [walk(tr, x, top) for x, top in
+                ((3, [6, 3]), (4, [7, 4]), (5, [8, 5]), (6, [6, 7]), (7, [10, 7]))]
+
+    # x = 3: one flip bridged; x = 4: the ranking stands; x = 5: with the hold still the
+    # ranking (the retrieval has contradicted the track twice running); x = 6: the best agrees
+    # again, which reopens the gate, so x = 7's flip is bridged
+    assert refs(hold=True) == [3, 7, 8, 6, 7]
+    # without the hold the gate alternates with the ranking while the contradiction lasts
+    assert refs(hold=False) == [3, 7, 5, 6, 7]

@@ -100,13 +100,15 @@ class TrackerConfig:
     # Measured on the demo vessel (`bench/stage2_seeds.py --seeds 6` on session 16's demo stage
     # 1; closed-loop stage-2 mean, survey test / val, and the inspection runs): off 0.529 /
     # 0.629 / 2.457 m, closed loop 1.42x the paper protocol's; 0.5 m, 1 frame, hold 0.392 /
-    # 0.632 / 2.449 m, 1.04x (test lower on 6 of 6 seeds, val on 2; stage 2 trains on walks
-    # with the gate too, and eval alone gives 0.409 / 0.631 / 2.444 m). On the same models,
-    # eval alone: 1 m, 1 frame, hold 0.399 / 0.635 / 2.432 m; 1 m, 2 frames, no hold (the gate
-    # before session 17) 0.402 / 0.652 m, where the tracker's reference walked alone (0.386 m)
-    # beats stage 2 on 4 seeds of 6. Val, where defaults are chosen, is even (+0.003 m): the
-    # gate shortens the error on mapped frames, where look-alike modules flip the top-1, and
-    # lengthens it a little off the map; the inspection runs, walks of their own, gain a little.
+    # 0.632 / 2.449 m, 1.04x (test lower on 6 of 6 seeds, val on 2; stage 2 trained on walks
+    # with the gate too; session 16's models walked with it: 0.409 / 0.631 / 2.444 m). Those
+    # models with other gates: 1 m, 1 frame, hold 0.399 / 0.635 / 2.432 m; 1 m, 2 frames, no
+    # hold (the gate before session 17) 0.402 / 0.652 m, where the tracker's reference walked
+    # alone (0.386 m) beats stage 2 on 4 seeds of 6; 1 m, 1 frame, no hold 0.431 / 0.630 m:
+    # the second frame is what costs val, the hold keeps the test gain. Val, where defaults are
+    # chosen, is even (+0.003 m): the gate shortens the error on mapped frames, where look-alike
+    # modules flip the top-1, and lengthens it a little off the map; the inspection runs, walks
+    # of their own, gain a little (lower on 5 seeds of 6).
     ref_gate_m: float = 0.5         # best reference this far from the prediction: look for another
     ref_gate_frames: int = 1        # frames in a row the gate may overrule the ranking
     ref_gate_hold: bool = True      # after it, no gate until the best agrees with the track

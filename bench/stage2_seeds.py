@@ -9,15 +9,18 @@ One seed's stage-2 figure moves by tens of percent on the demo vessel (208 test 
 variant is an ablation name (geo, loc, azi), `full`, or `name=JSON` with stage-2 config
 overrides, e.g. `rollout={"history": "rollout"}` or `single={"view_offsets": [0]}` (the
 retrieval views: each variant is trained and scored with its own). A "tracker" key holds
-edge.tracker.TrackerConfig overrides for the closed-loop walks instead, e.g.
-`gate={"tracker": {"ref_gate_m": 1.0}}`. The stage-1 model of --models is used as it is (its
-features through the frozen-activation cache). Closed loop is scored on the test split and, as
+edge.tracker.TrackerConfig overrides for the scored closed-loop walks instead (training's
+rollouts keep the defaults), e.g. `nogate={"tracker": {"ref_gate_m": 0.0}}`. The stage-1
+model of --models is used as it is (its features through the frozen-activation cache). Closed loop is scored on the test split and, as
 `closed-loop-val`, on the val split (where defaults are chosen), each also split into the
 frames the survey mapped and the others (`stage2_on_map`, `stage2_off_map`: the eval's
 `coverage`; a third of the demo's val frames lie off the map and carry most of its error,
-against 16 of 208 test frames). The last column is the
-closed-loop over xhz ratio of stage 2 (#3's target: at most 1.25). The JSON summary gives mean,
-median, min and max over the seeds: one seed that lands far off moves the mean of a few seeds.
+against 16 of 208 test frames). The column closed/xhz is the closed-loop over xhz ratio of
+stage 2 (#3's target: at most 1.25). xhz hands stage 2 the raw top-1, the closed loop the
+tracker's choice (its reference gate), so the last column sets the closed loop beside the same
+walk with the true positions as the tracker's history (`closed-loop-true-history`): how much
+stage 2 loses to its own history, like for like. The JSON summary gives mean, median, min and
+max over the seeds: one seed that lands far off moves the mean of a few seeds.
 `paired_with_first` compares each variant with the first one seed by seed (mean difference, and
 on how many seeds it is lower; val on the map too) and counts the seeds whose closed loop is
 below the tracker's reference walked alone.
@@ -184,31 +187,39 @@ def main(argv=None) -> int:
         row["closed-loop-val"] = {"stage2_mean": s["mean_over_decks"]["stage2_mean"]} \
             | on_off_map(s)
         row["ratio_closed_loop_xhz"] = row["closed-loop"]["stage2_mean"] / row["xhz"]["stage2_mean"]
+        s, _ = E.score("closed-loop", table, feats, runner, Q, tracker, own_track_baselines=False,
+                       true_history=True)
+        row["closed-loop-true-history"] = {"stage2_mean": s["mean_over_decks"]["stage2_mean"]}
+        row["ratio_closed_loop_true_history"] = \
+            row["closed-loop"]["stage2_mean"] / row["closed-loop-true-history"]["stage2_mean"]
         runs.append(row)
 
     summary = {}
     for name, _ in variants:
         rows = [r for r in runs if r["variant"] == name]
         entry = {}
-        for protocol in ("xhz", "closed-loop", "closed-loop-val"):
+        for protocol in ("xhz", "closed-loop", "closed-loop-val", "closed-loop-true-history"):
             for key in rows[0][protocol]:
                 v = np.array([r[protocol][key] for r in rows])
                 entry[f"{protocol}/{key}"] = spread(v)
-        entry["ratio_closed_loop_xhz"] = spread(np.array([r["ratio_closed_loop_xhz"] for r in rows]))
+        for ratio in ("ratio_closed_loop_xhz", "ratio_closed_loop_true_history"):
+            entry[ratio] = spread(np.array([r[ratio] for r in rows]))
         summary[name] = entry
     print(f"{'variant':16s} {'xhz stage-2':>20s} {'closed-loop stage-2':>22s} "
           f"{'closed-loop p_init':>20s} {'own-track p_init':>20s} {'val closed-loop':>20s} "
-          f"{'closed/xhz':>20s}   (mean over {args.seeds} seeds [min, max], metres)")
+          f"{'closed/xhz':>20s} {'closed/true-history':>20s}   "
+          f"(mean over {args.seeds} seeds [min, max], metres)")
     for name, e in summary.items():
         cell = lambda k: f"{e[k]['mean']:.3f} [{e[k]['min']:.2f}, {e[k]['max']:.2f}]"
         print(f"{name:16s} {cell('xhz/stage2_mean'):>20s} {cell('closed-loop/stage2_mean'):>22s} "
               f"{cell('closed-loop/pinit_mean'):>20s} {cell('closed-loop/own_pinit_mean'):>20s} "
-              f"{cell('closed-loop-val/stage2_mean'):>20s} {cell('ratio_closed_loop_xhz'):>20s}")
+              f"{cell('closed-loop-val/stage2_mean'):>20s} {cell('ratio_closed_loop_xhz'):>20s} "
+              f"{cell('ratio_closed_loop_true_history'):>20s}")
         med = lambda k: f"{e[k]['median']:.3f}"
         print(f"{'  median':16s} {med('xhz/stage2_mean'):>20s} "
               f"{med('closed-loop/stage2_mean'):>22s} {med('closed-loop/pinit_mean'):>20s} "
               f"{med('closed-loop/own_pinit_mean'):>20s} {med('closed-loop-val/stage2_mean'):>20s} "
-              f"{med('ratio_closed_loop_xhz'):>20s}")
+              f"{med('ratio_closed_loop_xhz'):>20s} {med('ratio_closed_loop_true_history'):>20s}")
     names = [name for name, _ in variants]
     paired = paired_with_first(runs, names)
     n = args.seeds

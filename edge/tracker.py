@@ -106,9 +106,8 @@ class TrackerConfig:
     # hold (the gate before session 17) 0.402 / 0.652 m, where the tracker's reference walked
     # alone (0.386 m) beats stage 2 on 4 seeds of 6; 1 m, 1 frame, no hold 0.431 / 0.630 m:
     # the second frame is what costs val, the hold keeps the test gain. Val, where defaults are
-    # chosen, is even (+0.003 m): the gate shortens the error on mapped frames, where look-alike
-    # modules flip the top-1, and lengthens it a little off the map; the inspection runs, walks
-    # of their own, gain a little (lower on 5 seeds of 6).
+    # chosen, is even (+0.003 m; on its mapped frames 0.238 -> 0.239 m, off them 1.285 ->
+    # 1.274 m); the inspection runs, walks of their own, gain a little (lower on 5 seeds of 6).
     ref_gate_m: float = 0.5         # best reference this far from the prediction: look for another
     ref_gate_frames: int = 1        # frames in a row the gate may overrule the ranking
     ref_gate_hold: bool = True      # after it, no gate until the best agrees with the track

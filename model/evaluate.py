@@ -107,14 +107,16 @@ def _errors(est: dict[str, np.ndarray], gt: np.ndarray) -> dict[str, np.ndarray]
 
 
 def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db_feat, db_yaw,
-                tracker_config=None, exits=None, deck_best=None):
+                tracker_config=None, exits=None, deck_best=None, true_xy=None):
     """Walk every sequence in order as the device does: edge.tracker picks the reference and
     keeps the history (the system's own estimates); sequences step in lockstep so stage 2 runs
     batched. Before a track holds two estimates the output is the reference's position (coarse);
     a lost frame (the tracker's rule) gives the reference's position and drops the track.
     `exits` ({deck: [n, 2]}) turns on the tracker's deck-exit rule; `deck_best` (the output of
     metrics.best_per_group over the database decks) gives it each deck's best reference, as the
-    device's whole-map search does.
+    device's whole-map search does. `true_xy` (the queries' true positions) makes those the
+    history the tracker keeps: the paper's true history with the device's choice of reference,
+    so the closed loop can be set beside it like for like.
     """
     n = len(q_feat)
     est = db_xy[top[:, 0]].copy()
@@ -159,7 +161,8 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
             extrap[idx] = 2 * pr[:, 1] - pr[:, 2]
             coarse[idx] = False
         for i, tr in live:     # a lost frame drops the track, as on the device
-            tr.update(q_feat[i], est[i], float(q_yaw[i]), keep=not lost[i])
+            tr.update(q_feat[i], est[i] if true_xy is None else true_xy[i], float(q_yaw[i]),
+                      keep=not lost[i])
     return {"est": est, "pinit": pinit, "extrap": extrap, "coarse": coarse, "wts": wts,
             "hist": hist, "consistent": consistent, "r1_xy": r1_xy, "deck": deck, "lost": lost,
             "doubt": doubt}
@@ -314,14 +317,15 @@ def reference_output(fq, fr, pr_m, az):
 
 
 def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
-          own_track_baselines: bool = True) -> tuple[dict, dict]:
+          own_track_baselines: bool = True, true_history: bool = False) -> tuple[dict, dict]:
     """Retrieval, stage 2 and the baselines on precomputed arrays (torch models or the exported
     ONNX ones alike): `runner(fq, fr, pr_m, az) -> (pos, p_init, weights)` in metres.
     In closed-loop and separate-run the baselines come twice: `extrap` and `pinit` computed on
     stage 2's own track (one step: what this frame would be given stage 2's history), and, with
     `own_track_baselines`, `own_extrap`, `own_pinit` and `own_ref` (the tracker's reference),
     each a whole system walking the loop on its own estimates, as a device running it would.
-    Returns the per-deck summary and the per-query arrays."""
+    `true_history` (closed-loop): the tracker keeps the true positions as the history
+    (closed_loop's `true_xy`). Returns the per-deck summary and the per-query arrays."""
     q, q_xy, q_feat, q_deck, q_yaw = Q["q"], Q["q_xy"], Q["q_feat"], Q["q_deck"], Q["q_yaw"]
     seq, order = Q["seq"], Q["order"]
     db_xy, db_feat, db_yaw = Q["db_xy"], Q["db_feat"], Q["db_yaw"]
@@ -348,7 +352,8 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
         deck_best = metrics.best_per_group(Q["q_desc"], Q["db_desc"], Q["db_deck"])
         walk = lambda system: closed_loop(system, q_feat, q_yaw, seq, order, top, sims, db_xy,
                                           Q["db_deck"], db_feat, db_yaw, tracker_config,
-                                          Q.get("exits"), deck_best)
+                                          Q.get("exits"), deck_best,
+                                          q_xy if true_history else None)
         cl = walk(runner)
         est, pinit, extrap, coarse, wts, hist, consistent, r1_xy, doubt, lost = (
             cl[k] for k in ("est", "pinit", "extrap", "coarse", "wts", "hist", "consistent",

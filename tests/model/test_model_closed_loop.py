@@ -47,3 +47,19 @@ def test_training_validation_skips_the_own_track_walks():
                          own_track_baselines=False)
     assert "own_pinit_mean" not in summary["mean_over_decks"]
     assert "pinit_mean" in summary["mean_over_decks"]
+
+
+def test_true_history_walk_keeps_the_true_positions_as_the_history():
+    # the tracker's walk with the truth as its history (the bench's like-for-like figure
+    # beside the closed loop): the history stage 2 gets is the previous two true positions
+    Q = l_shaped_walk()
+    _, per = E.score("closed-loop", None, Q["db_feat"], E.extrapolation_output, Q,
+                     own_track_baselines=False, true_history=True)
+    ran = np.flatnonzero(~per["coarse"])
+    assert len(ran) > 30
+    assert np.allclose(per["hist"][ran, 0], Q["q_xy"][ran - 1])
+    assert np.allclose(per["hist"][ran, 1], Q["q_xy"][ran - 2])
+    # so constant velocity errs only at the corner, where on its own estimates it runs on east
+    _, own = E.score("closed-loop", None, Q["db_feat"], E.extrapolation_output, Q,
+                     own_track_baselines=False)
+    assert per["err"]["stage2"].mean() < own["err"]["stage2"].mean() / 2

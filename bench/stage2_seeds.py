@@ -11,11 +11,11 @@ overrides, e.g. `rollout={"history": "rollout"}` or `single={"view_offsets": [0]
 retrieval views: each variant is trained and scored with its own). A "tracker" key holds
 edge.tracker.TrackerConfig overrides for the scored closed-loop walks instead (training's
 rollouts keep the defaults), e.g. `nogate={"tracker": {"ref_gate_m": 0.0}}`. The stage-1
-model of --models is used as it is (its features through the frozen-activation cache). Closed loop is scored on the test split and, as
-`closed-loop-val`, on the val split (where defaults are chosen), each also split into the
-frames the survey mapped and the others (`stage2_on_map`, `stage2_off_map`: the eval's
-`coverage`; a third of the demo's val frames lie off the map and carry most of its error,
-against 16 of 208 test frames). The column closed/xhz is the closed-loop over xhz ratio of
+model of --models is used as it is (its features through the frozen-activation cache). Closed
+loop is scored on the test split and, as `closed-loop-val`, on the val split (where defaults
+are chosen), each also split into the frames the survey mapped and the others
+(`stage2_on_map`, `stage2_off_map`: the eval's `coverage`; a third of the demo's val frames lie
+off the map and carry most of its error, against 16 of 208 test frames). The column closed/xhz is the closed-loop over xhz ratio of
 stage 2 (#3's target: at most 1.25). xhz hands stage 2 the raw top-1, the closed loop the
 tracker's choice (its reference gate), so the last column sets the closed loop beside the same
 walk with the true positions as the tracker's history (`closed-loop-true-history`): how much

@@ -16,7 +16,7 @@ import numpy as np
 
 from proteus_edge.calib.camera import CameraModel, undistort_to_crop
 from proteus_edge.calib.equirect import CropSpec, crop, crop_maps, ray_to_pano_pixel, six_views
-from proteus_edge.report import write_json
+from proteus_edge.core.report import write_json
 
 
 def per_call_ms(fn, repeats: int) -> float:

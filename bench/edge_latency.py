@@ -77,7 +77,7 @@ def build_standin(out: Path, map_size: int) -> None:
     import torch
 
     from proteus_edge.calib.equirect import CropSpec, crop
-    from proteus_edge.calib.ship import XHZ_DECKS, CoordNorm
+    from proteus_edge.core.ship import XHZ_DECKS, CoordNorm
     from proteus_edge.export import onnx_export as ox
     from proteus_edge.export.bundle import write_manifest
     from proteus_edge.export.quantize import quantize_model
@@ -129,7 +129,7 @@ def build_standin(out: Path, map_size: int) -> None:
 # ------------------------------------------------------------------ measuring
 def measure(bundle_path: Path, source: str, threads: int, log_dir: Path,
             single_view: bool = False) -> dict:
-    from proteus_edge.edge.bundle import load_bundle
+    from proteus_edge.core.bundle import load_bundle
     from proteus_edge.edge.localizer import Localizer, LocalizerConfig
     from proteus_edge.edge.mcap_log import McapLog
     from proteus_edge.edge.runtime import Runtime
@@ -209,7 +209,7 @@ def main(argv=None) -> int:
             result["views_vs_single_view_e2e_p50"] = result["e2e_p50_ms"] / single["e2e_p50_ms"]
     print(json.dumps(result, indent=2))
     if args.json:
-        from proteus_edge.report import write_json
+        from proteus_edge.core.report import write_json
         write_json(args.json, result)
     return 0
 

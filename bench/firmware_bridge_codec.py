@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from proteus_edge.firmware_bridge import protocol as P
-from proteus_edge.report import write_json
+from proteus_edge.core.report import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 BUILD = ROOT / "build" / "firmware_bridge_bench"

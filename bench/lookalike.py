@@ -78,8 +78,8 @@ def main(argv=None) -> int:
     from proteus_edge.model.encode import DEFAULT_CACHE
     from proteus_edge.model.stage2 import read_stage2_config, view_offsets
     from proteus_edge.model.train import survey_features
-    from proteus_edge.report import write_json
-    from proteus_edge.views import parse_offsets
+    from proteus_edge.core.report import write_json
+    from proteus_edge.core.views import parse_offsets
 
     try:
         views = parse_offsets(args.views) if args.views else \

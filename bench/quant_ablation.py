@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from proteus_edge.export.quantize import QuantSettings
-from proteus_edge.report import progress, write_json
+from proteus_edge.core.report import progress, write_json
 
 # Each setting spells out its calibration, so a change of QuantSettings' defaults does not
 # change what the names below measure.
@@ -157,7 +157,7 @@ def main(argv=None) -> int:
     if unknown:
         sys.exit(f"quant_ablation: unknown settings {unknown}; choose from {list(SETTINGS)}")
 
-    from proteus_edge.calib.ship import CoordNorm
+    from proteus_edge.core.ship import CoordNorm
     from proteus_edge.export import onnx_export as ox
     from proteus_edge.export.main import STAGE2_INT8_PREFIXES, _change, _xhz_scores
     from proteus_edge.export.onnx_models import OnnxStage2Runner

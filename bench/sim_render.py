@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     import trimesh
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    from proteus_edge.report import write_json
+    from proteus_edge.core.report import write_json
     from proteus_edge.sim import camera, presets
     from proteus_edge.sim.render import RenderScene, render_pano, world_dirs
     from proteus_edge.sim.runs import make_runs
@@ -96,7 +96,7 @@ def estimate(preset: str, seed: int, sample: int, json_path: str | None, workers
     import os
     import tempfile
 
-    from proteus_edge.report import progress, write_json
+    from proteus_edge.core.report import progress, write_json
     from proteus_edge.sim import generate, presets
     from proteus_edge.sim.runs import make_runs
     from proteus_edge.sim.vessel import Vessel, VesselParams

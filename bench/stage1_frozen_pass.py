@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     from proteus_edge.model.encode import SplitStage1, descriptors_features
     from proteus_edge.model.frozen_onnx import FrozenRunner, torch_frozen_acts
     from proteus_edge.model.stage1 import Stage1Model
-    from proteus_edge.report import progress
+    from proteus_edge.core.report import progress
 
     default_threads = torch.get_num_threads()
     result = {"size": args.size, "crops": args.crops, "batch": args.batch, "rounds": args.rounds,

@@ -138,15 +138,15 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from proteus_edge.calib.ship import CoordNorm
-    from proteus_edge.edge.tracker import TrackerConfig
+    from proteus_edge.core.ship import CoordNorm
+    from proteus_edge.core.tracker import TrackerConfig
     from proteus_edge.model import evaluate as E
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.encode import DEFAULT_CACHE
     from proteus_edge.model.stage2 import read_stage2_config
     from proteus_edge.model.train import survey_features
     from proteus_edge.model.train_stage2 import train_stage2
-    from proteus_edge.report import progress, write_json
+    from proteus_edge.core.report import progress, write_json
 
     ds = load_survey(args.data)
     table = crop_table(ds)

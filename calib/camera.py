@@ -25,7 +25,7 @@ from typing import Iterable
 import numpy as np
 
 from proteus_edge.calib.equirect import CropSpec, body_from_camera
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 MODELS = ("pinhole", "fisheye")
 CALIB_FORMAT = "proteus-edge-calib/1"

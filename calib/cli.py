@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 
@@ -58,7 +58,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def run_camera(args: argparse.Namespace) -> int:
     from proteus_edge.calib.camera import calibrate, parse_board
-    from proteus_edge.report import progress, write_json
+    from proteus_edge.core.report import progress, write_json
 
     board = parse_board(args.board)
     if not args.images.is_dir():

@@ -6,7 +6,7 @@ A `ShipFrame` is what a bundle carries to say how its positions relate to the ve
 - CAD -> metres: the paper's labels were clicked on the ship's CAD drawings and converted at a
   ratio of 80 drawing units to 1 metre. Here metres = (cad - cad_origin) / cad_units_per_metre,
   per deck drawing (deck-local metres); the deck's Y offset then gives ship-frame metres.
-- Ship frame <-> (deck, local x, y): ship = local + (0, deck.y_offset) (see `calib/ship.py`).
+- Ship frame <-> (deck, local x, y): ship = local + (0, deck.y_offset) (see `core/ship.py`).
 - Normalization: the paper's [-1, 1] scaling (`CoordNorm`), fitted on the map's positions.
 """
 from __future__ import annotations
@@ -16,8 +16,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from proteus_edge.calib.ship import XHZ_DECKS, CoordNorm, DeckTable
-from proteus_edge.errors import UserError
+from proteus_edge.core.ship import XHZ_DECKS, CoordNorm, DeckTable
+from proteus_edge.core.errors import UserError
 
 PAPER_CAD_UNITS_PER_METRE = 80.0
 

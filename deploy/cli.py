@@ -6,7 +6,7 @@ import sys
 from functools import partial
 from pathlib import Path
 
-from proteus_edge.report import write_json
+from proteus_edge.core.report import write_json
 
 
 def register(sub) -> None:
@@ -47,7 +47,7 @@ def _emit(args, report: dict) -> None:
 
 def run_flash(args) -> int:
     from proteus_edge.deploy import flash as fl
-    from proteus_edge.errors import UserError
+    from proteus_edge.core.errors import UserError
 
     if not args.rollback and args.bundle is None:
         raise UserError("give a BUNDLE to flash, or --rollback")

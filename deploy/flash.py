@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 APP_DIR = Path("opt/proteus-edge")
 
@@ -154,7 +154,7 @@ def _copy_bundle(bundle: Path, dest: Path) -> None:
 
 
 def default_verify(path: Path, key: Path | None) -> None:
-    from proteus_edge.edge.bundle import load_bundle
+    from proteus_edge.core.bundle import load_bundle
 
     load_bundle(path, key=key)
 

@@ -9,7 +9,7 @@ import subprocess
 from pathlib import Path
 
 from proteus_edge.deploy.flash import bundle_id
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 
 def parse_host(host: str) -> tuple[str, int]:

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from proteus_edge.errors import UserError
-from proteus_edge.report import write_json
+from proteus_edge.core.errors import UserError
+from proteus_edge.core.report import write_json
 
 MAX_ERROR_M = 5.0          # a recorded survey frame must land near its own place
 
@@ -34,10 +34,10 @@ def register(sub) -> None:
 
 def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
              threads: int = 1) -> dict:
-    from proteus_edge.edge.bundle import load_bundle
+    from proteus_edge.core.bundle import load_bundle
     from proteus_edge.edge.localizer import Localizer
     from proteus_edge.edge.sources import Frame
-    from proteus_edge.xhz import read_image
+    from proteus_edge.core.xhz import read_image
 
     t0 = time.monotonic()
     bundle = load_bundle(bundle_path, key=key)

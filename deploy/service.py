@@ -13,7 +13,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from proteus_edge.deploy.retention import RetentionPolicy, enforce
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 RUN_KEYS = {"bundle": None, "source": None, "serial": None, "mavlink": None, "rate": 5.0,
             "speed": "1", "threads": 1, "key": None, "yaw": None, "thumbnails": 0.0,

@@ -63,7 +63,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _recover(args: argparse.Namespace) -> int:
     from proteus_edge.edge.mcap_log import recover
-    from proteus_edge.report import write_json
+    from proteus_edge.core.report import write_json
 
     result = recover(args.input, args.output)
     state = "unfinished/truncated tail dropped" if result["truncated"] else "file was complete"

@@ -4,9 +4,9 @@ Per frame: query crop in the map's geometry (a panorama: the crop at the mount y
 each further view offset of the manifest's `retrieval`, through the cached remap tables; a
 perspective camera: its precomputed undistort-and-reproject tables) -> stage 1 (descriptor +
 feature, one batched pass over the views) -> exact top-K cosine search (one matrix-vector product
-against the precomputed float32 map matrix: place descriptors of proteus_edge.views for a
+against the precomputed float32 map matrix: place descriptors of proteus_edge.core.views for a
 panorama, the crop descriptors for a perspective camera's single view) -> the tracker
-(edge/tracker.py: deck with hysteresis and the deck-exit rule, the best reference on the held
+(core/tracker.py: deck with hysteresis and the deck-exit rule, the best reference on the held
 deck, history kept honest) -> stage 2 with
 the rolling two-frame history (features, *estimated* positions, azimuths) -> confidence and
 status.
@@ -29,12 +29,12 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from proteus_edge.calib.equirect import CropSpec, crop_maps
-from proteus_edge.edge.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUTS, STAGE2_OUTPUT,
+from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUTS, STAGE2_OUTPUT,
                                       Bundle)
-from proteus_edge.edge.tracker import DeckVote, Tracker, TrackerConfig  # noqa: F401 (re-export)
-from proteus_edge.errors import UserError
-from proteus_edge.ort_session import session_options
-from proteus_edge.views import SINGLE, check_offsets, place_descriptors, query_place
+from proteus_edge.core.tracker import DeckVote, Tracker, TrackerConfig  # noqa: F401 (re-export)
+from proteus_edge.core.errors import UserError
+from proteus_edge.core.ort_session import session_options
+from proteus_edge.core.views import SINGLE, check_offsets, place_descriptors, query_place
 
 log = logging.getLogger("proteus_edge.edge.localizer")
 
@@ -73,7 +73,7 @@ def limit_blas_threads(n: int) -> bool:
 
 def sent_as_ok(consistent, deck_doubt, confidence, ok_confidence: float):
     """The "ok" status of a frame whose stage 2 ran: the track agrees with the reference, the
-    deck is not in doubt (edge/tracker.py), whatever the model says otherwise, and the
+    deck is not in doubt (core/tracker.py), whatever the model says otherwise, and the
     confidence reaches `ok_confidence`. Scalars or arrays (`proteus-edge eval` uses it too)."""
     return np.logical_and(np.logical_and(consistent, np.logical_not(deck_doubt)),
                           np.asarray(confidence) >= ok_confidence)
@@ -99,7 +99,7 @@ def stated_confidence(confidence, deck_doubt, cap: float):
 @dataclass
 class LocalizerConfig:
     top_k: int = 5
-    # the tracker's rules (edge/tracker.py, where the defaults are explained)
+    # the tracker's rules (core/tracker.py, where the defaults are explained)
     deck_switch_frames: int = TrackerConfig.deck_switch_frames
     gate_m: float = TrackerConfig.gate_m
     sim_slack: float = TrackerConfig.sim_slack
@@ -457,7 +457,7 @@ class Localizer:
         t3 = time.perf_counter()
 
         # The tracker decides the deck, picks the reference (re-ranked by the track) and hands
-        # out the history stage 2 may use (edge/tracker.py).
+        # out the history stage 2 may use (core/tracker.py).
         top, top_sims = self.tracker.with_held_deck(top, top_sims, self._best_on_deck)
         sel = self.tracker.select(top, top_sims)
         deck, switched, ref = sel.deck, sel.deck_switched, sel.ref

@@ -25,8 +25,8 @@ import threading
 import time
 from pathlib import Path
 
-from proteus_edge.edge import topics
-from proteus_edge.errors import UserError
+from proteus_edge.core import topics
+from proteus_edge.core.errors import UserError
 
 log = logging.getLogger("proteus_edge.edge.mcap_log")
 

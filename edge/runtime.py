@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from proteus_edge.edge import topics
-from proteus_edge.errors import UserError
+from proteus_edge.core import topics
+from proteus_edge.core.errors import UserError
 
 log = logging.getLogger("proteus_edge.edge.runtime")
 
@@ -401,10 +401,10 @@ class _progress:
 
 def run_from_args(args, log_writer=None) -> int:
     """`proteus-edge run`; `log_writer` replaces the --log file (the service's rotating log)."""
-    from proteus_edge.edge.bundle import load_bundle
+    from proteus_edge.core.bundle import load_bundle
     from proteus_edge.edge.localizer import Localizer, LocalizerConfig
     from proteus_edge.edge.sources import min_pano_width_for_crop, open_source, parse_speed
-    from proteus_edge.report import write_json
+    from proteus_edge.core.report import write_json
 
     if args.rate <= 0:
         raise UserError("--rate must be positive (Hz)")

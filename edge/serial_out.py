@@ -19,7 +19,7 @@ import logging
 import threading
 import time
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 log = logging.getLogger("proteus_edge.edge.serial_out")
 

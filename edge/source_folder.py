@@ -14,7 +14,7 @@ from typing import Iterator
 import numpy as np
 
 from proteus_edge.edge.sources import Frame, FrameSource, GroundTruth, decode_image
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 UNLABELLED_PERIOD_NS = 200_000_000      # 5 Hz for a bare folder of images
@@ -49,7 +49,7 @@ class FolderSource(FrameSource):
                 kind = "pano"  # a bare folder is taken as panoramas if 2:1, decided at decode
                 self.items.append((i * UNLABELLED_PERIOD_NS, p, kind, None, None))
             return
-        from proteus_edge.xhz import XHZDataset
+        from proteus_edge.core.xhz import XHZDataset
 
         root, scene_ids = found
         dataset = XHZDataset.load(root, scenes=scene_ids, check_images=False)

@@ -11,9 +11,9 @@ import logging
 import time
 from typing import Iterator
 
-from proteus_edge.edge import topics
+from proteus_edge.core import topics
 from proteus_edge.edge.sources import Frame, FrameSource, GroundTruth, decode_image
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 log = logging.getLogger("proteus_edge.edge.source_mcap")
 

@@ -10,7 +10,7 @@ import time
 from typing import Iterator
 
 from proteus_edge.edge.sources import Frame, FrameSource
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 PREVIEW_SIZE = (1280, 720)
 

@@ -12,7 +12,7 @@ import time
 from typing import Iterator
 
 from proteus_edge.edge.sources import Frame, FrameSource
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 log = logging.getLogger("proteus_edge.edge.source_v4l2")
 

@@ -26,7 +26,7 @@ from typing import Iterator
 
 import numpy as np
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 log = logging.getLogger("proteus_edge.edge.sources")
 

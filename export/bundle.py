@@ -1,4 +1,4 @@
-"""Write, sign and pack bundles (the format is defined and verified in edge/bundle.py)."""
+"""Write, sign and pack bundles (the format is defined and verified in core/bundle.py)."""
 from __future__ import annotations
 
 import json
@@ -6,8 +6,8 @@ import os
 import tarfile
 from pathlib import Path
 
-from proteus_edge.edge.bundle import FORMAT_VERSION, MANIFEST, SIGNATURE, sha256_file
-from proteus_edge.errors import UserError
+from proteus_edge.core.bundle import FORMAT_VERSION, MANIFEST, SIGNATURE, sha256_file
+from proteus_edge.core.errors import UserError
 
 
 def write_manifest(bundle: Path, fields: dict) -> Path:

@@ -9,7 +9,7 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
-from proteus_edge.report import write_json
+from proteus_edge.core.report import write_json
 
 
 def register(sub) -> None:
@@ -74,7 +74,7 @@ def register(sub) -> None:
 @contextmanager
 def opened_bundle(path: Path):
     """A bundle directory as it is, or a .tar unpacked into a temporary directory."""
-    from proteus_edge.errors import UserError
+    from proteus_edge.core.errors import UserError
 
     if path.is_dir():
         yield path
@@ -125,7 +125,7 @@ def run_keygen(args) -> int:
 
 
 def run_verify(args) -> int:
-    from proteus_edge.edge.bundle import load_bundle
+    from proteus_edge.core.bundle import load_bundle
 
     with opened_bundle(args.bundle) as path:
         bundle = load_bundle(path, key=args.key)
@@ -139,7 +139,7 @@ def run_verify(args) -> int:
 
 
 def run_info(args) -> int:
-    from proteus_edge.edge.bundle import load_bundle
+    from proteus_edge.core.bundle import load_bundle
 
     with opened_bundle(args.bundle) as path:
         bundle = load_bundle(path)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 from proteus_edge.export.onnx_models import OnnxStage1, OnnxStage2Runner, rgb01_batch
 from proteus_edge.export.quantize import QuantSettings, quantize_model
 
@@ -127,7 +127,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
            log=lambda s: None) -> dict:
     import torch
 
-    from proteus_edge.calib.ship import CoordNorm, XHZ_DECKS
+    from proteus_edge.core.ship import CoordNorm, XHZ_DECKS
     from proteus_edge.calib.shipframe import ShipFrame
     from proteus_edge.export import onnx_export as ox
     from proteus_edge.export.bundle import sign_bundle, write_manifest
@@ -330,7 +330,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
                             "camera": camera is not None},
             "map": {"n": len(table), "dtype": np.dtype(map_dtype).name,
                     "descriptor_dim": int(descq.shape[1]), "feature_dim": int(featq.shape[1])},
-            # panorama queries retrieve with these views (proteus_edge.views; map.npz
+            # panorama queries retrieve with these views (proteus_edge.core.views; map.npz
             # view_partners); a perspective camera has one view and uses the crop descriptors
             "retrieval": {"view_offsets_deg": list(views)},
             "latency_budget_ms": LATENCY_BUDGET_MS, "latency_target_ms": LATENCY_TARGET_MS,

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from proteus_edge.export.quantize import session
-from proteus_edge.report import progress
+from proteus_edge.core.report import progress
 
 
 def rgb01_batch(images: list[np.ndarray]) -> np.ndarray:

@@ -46,7 +46,7 @@ class QuantSettings:
     method: str = "percentile"
     per_channel: bool = True
     # 7-bit weights: on x86 CPUs without VNNI ONNX Runtime's fast int8 kernel saturates on
-    # 8-bit ones (proteus_edge/ort_session.py), so an 8-bit bundle computes other numbers on an
+    # 8-bit ones (core/ort_session.py), so an 8-bit bundle computes other numbers on an
     # AVX2-only robot than where export validated it, or runs ORT's exact kernels there, which
     # are slower. 7-bit weights cannot saturate: the same numbers everywhere at full speed.
     # The figures above were measured on a VNNI machine with 8-bit weights. On an AVX2-only
@@ -370,7 +370,7 @@ def quantize_model(fp32_path: Path, int8_path: Path, calibration: dict[str, np.n
 def session(path: Path, threads: int = 1):
     import onnxruntime as ort
 
-    from proteus_edge.ort_session import session_options
+    from proteus_edge.core.ort_session import session_options
 
     return ort.InferenceSession(str(path), session_options(threads),
                                 providers=["CPUExecutionProvider"])

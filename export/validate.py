@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from proteus_edge.errors import UserError
-from proteus_edge.ort_session import session_options
+from proteus_edge.core.errors import UserError
+from proteus_edge.core.ort_session import session_options
 
 
 def _dims(value_info) -> list:

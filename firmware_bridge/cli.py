@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 
 def register(subparsers) -> None:
@@ -101,7 +101,7 @@ def listen_main(args: argparse.Namespace) -> int:
 
     from proteus_edge.firmware_bridge.link import Link, open_serial, parse_serial_url
     from proteus_edge.firmware_bridge.protocol import COUNTERS, Ack, Heartbeat, message_to_dict
-    from proteus_edge.report import write_json
+    from proteus_edge.core.report import write_json
 
     _stop_on_signals()
     if args.count is not None and args.count < 1:

@@ -5,7 +5,7 @@ listen` uses it from the controller's side.
 """
 from __future__ import annotations
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 from proteus_edge.firmware_bridge.protocol import Encoder, Message, StreamDecoder
 
 DEFAULT_BAUD = 115200

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import time
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 from proteus_edge.firmware_bridge.protocol import Pose, Status
 
 MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY = 197

@@ -102,5 +102,5 @@ def make_aggregator(name: str, channels: int, dim: int = 512) -> nn.Module:
         return GeM(channels, dim)
     if name == "netvlad":
         return NetVLAD(channels, dim)
-    from proteus_edge.errors import UserError
+    from proteus_edge.core.errors import UserError
     raise UserError(f"unknown aggregator {name!r}; choose one of {', '.join(AGGREGATORS)}")

@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -85,7 +85,7 @@ def register(sub) -> None:
 
 
 def _offsets(text: str) -> tuple[int, ...]:
-    from proteus_edge.views import parse_offsets
+    from proteus_edge.core.views import parse_offsets
 
     try:
         return parse_offsets(text)
@@ -124,8 +124,8 @@ def _train(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     from proteus_edge.model.evaluate import evaluate_many
-    from proteus_edge.report import write_json
-    from proteus_edge.views import SINGLE
+    from proteus_edge.core.report import write_json
+    from proteus_edge.core.views import SINGLE
 
     report = evaluate_many(args.data, args.models, args.protocol, args.cache,
                            SINGLE if args.single_view else None, args.split)

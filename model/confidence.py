@@ -8,7 +8,7 @@ Fitted on the survey's val split walked in closed loop (as the device runs), sav
 M/confidence.json {"features", "mean", "std", "weights", "bias", "threshold_m"}; the eval report
 shows its reliability curve on the test queries (ECE = expected calibration error).
 
-A models folder that retrieves with several panorama views (proteus_edge.views) gets a second
+A models folder that retrieves with several panorama views (proteus_edge.core.views) gets a second
 model under "single_view", fitted on the same val walk retrieved with the boresight crop alone:
 a perspective camera and `--single-view` retrieve that way, and their similarities and error
 rates are not the views'. Measured on the demo vessel (test split, closed loop): the views'

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from proteus_edge.calib.equirect import CropSpec, crop
-from proteus_edge.errors import UserError
-from proteus_edge.views import partner_rows
-from proteus_edge.xhz import YAWS, View, XHZDataset, read_image
+from proteus_edge.core.errors import UserError
+from proteus_edge.core.views import partner_rows
+from proteus_edge.core.xhz import YAWS, View, XHZDataset, read_image
 
 
 def survey_root(data: str | Path) -> Path:
@@ -70,7 +70,7 @@ class CropTable:
         return np.char.add(np.char.add(self.scene.astype(str), "/"), self.index.astype(str))
 
     def partners(self, offsets) -> np.ndarray:
-        """[M, V]: each row's crops of the same frame at yaw + offsets (proteus_edge.views)."""
+        """[M, V]: each row's crops of the same frame at yaw + offsets (proteus_edge.core.views)."""
         return partner_rows(self.frame_ids(), self.yaw, offsets)
 
     def lookup(self) -> dict[tuple[str, int, int], int]:

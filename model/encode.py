@@ -24,7 +24,7 @@ from proteus_edge.model.crops_torch import augment, crop_batch
 from proteus_edge.model.data import CropTable, load_pano, load_view, to_tensor
 from proteus_edge.model.frozen_onnx import FrozenRunner, frozen_digest
 from proteus_edge.model.stage1 import Stage1Model
-from proteus_edge.report import progress
+from proteus_edge.core.report import progress
 
 DEFAULT_CACHE = Path(".cache") / "model"
 

@@ -14,7 +14,7 @@ from the same two previous positions the network gets (no image), and p_init (th
 similarity-weighted centroid). Closed-loop protocols also report error over time (first vs last
 quarter of every sequence). Metric code is torch-free (model.metrics).
 
-Retrieval compares place descriptors (proteus_edge.views: the query crop and the crops at the
+Retrieval compares place descriptors (proteus_edge.core.views: the query crop and the crops at the
 models folder's view offsets, front and back by default); a database crop's other views count
 only where they are database crops themselves, so no query image leaks into the database.
 """
@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from proteus_edge.calib.ship import CoordNorm, deck_exits
+from proteus_edge.core.ship import CoordNorm, deck_exits
 from proteus_edge.edge.localizer import (LocalizerConfig, confidence_model, sent_as_ok,
                                          stated_confidence)
-from proteus_edge.edge.tracker import Tracker, TrackerConfig
-from proteus_edge.errors import UserError
+from proteus_edge.core.tracker import Tracker, TrackerConfig
+from proteus_edge.core.errors import UserError
 from proteus_edge.model import confidence, metrics
 from proteus_edge.model.data import crop_table, load_survey, run_roots
 from proteus_edge.model.encode import DEFAULT_CACHE
@@ -38,8 +38,8 @@ from proteus_edge.model.stage1 import read_stage1_config
 from proteus_edge.model.stage2 import load_stage2, read_stage2_config, view_offsets
 from proteus_edge.model.train import survey_features
 from proteus_edge.model.train_stage2 import history_rows
-from proteus_edge.views import SINGLE, check_offsets, place_descriptors
-from proteus_edge.xhz import XHZDataset
+from proteus_edge.core.views import SINGLE, check_offsets, place_descriptors
+from proteus_edge.core.xhz import XHZDataset
 
 PROTOCOLS = ("xhz", "closed-loop", "separate-run")
 

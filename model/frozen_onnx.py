@@ -72,7 +72,7 @@ def export_frozen(split, size: int, path: Path) -> Path:
 def ort_session(path: Path, threads: int | None = None):
     import onnxruntime as ort
 
-    from proteus_edge.ort_session import session_options
+    from proteus_edge.core.ort_session import session_options
 
     return ort.InferenceSession(str(path), session_options(threads or os.cpu_count() or 1),
                                 providers=["CPUExecutionProvider"])

@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 from proteus_edge.model.aggregation import make_aggregator
 from proteus_edge.model.backbones import Backbone, resolve_spec
 

@@ -59,8 +59,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from proteus_edge.errors import UserError
-from proteus_edge.views import SINGLE
+from proteus_edge.core.errors import UserError
+from proteus_edge.core.views import SINGLE
 
 ABLATIONS = ("geo", "loc", "azi")
 YAW_ENCODINGS = ("degrees", "sincos")
@@ -257,7 +257,7 @@ def read_stage2_config(models_dir: str | Path) -> dict:
 
 
 def view_offsets(cfg: dict) -> tuple[int, ...]:
-    """The retrieval views (proteus_edge.views) a stage-2 config was trained with; a models
+    """The retrieval views (proteus_edge.core.views) a stage-2 config was trained with; a models
     folder from before they existed retrieved with the single crop."""
     return tuple(int(v) for v in cfg.get("view_offsets", SINGLE))
 

@@ -16,15 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from proteus_edge.calib.ship import CoordNorm
-from proteus_edge.errors import UserError
+from proteus_edge.core.ship import CoordNorm
+from proteus_edge.core.errors import UserError
 from proteus_edge.model.data import crop_table, load_survey
 from proteus_edge.model.encode import DEFAULT_CACHE, SplitStage1, cached_activations, descriptors_features
 from proteus_edge.model.stage1 import load_stage1, read_stage1_config, save_stage1
 from proteus_edge.model.stage2 import save_stage2
 from proteus_edge.model.train_stage1 import train_stage1
 from proteus_edge.model.train_stage2 import PAPER_SCHEDULE, train_stage2
-from proteus_edge.report import write_json
+from proteus_edge.core.report import write_json
 
 
 def survey_features(models_dir, ds, table, cache_dir):
@@ -44,7 +44,7 @@ def fit_confidence(data, models_dir, cache_dir) -> dict:
     from proteus_edge.model import confidence
     from proteus_edge.model.evaluate import evaluate
     from proteus_edge.model.stage2 import read_stage2_config, view_offsets
-    from proteus_edge.views import SINGLE
+    from proteus_edge.core.views import SINGLE
 
     def fit_on(views):
         pq = evaluate(data, models_dir, "closed-loop", cache_dir, split="val",

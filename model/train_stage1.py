@@ -28,13 +28,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from proteus_edge.allocator import keep_freed_memory
+from proteus_edge.core.allocator import keep_freed_memory
 from proteus_edge.model.aggregation import NetVLAD, init_linear_pca
 from proteus_edge.model.data import CropTable, positives_mask
 from proteus_edge.model.encode import SplitStage1, cached_activations, descriptors_features
 from proteus_edge.model.metrics import recall_at, retrieve
 from proteus_edge.model.stage1 import Stage1Model
-from proteus_edge.report import progress
+from proteus_edge.core.report import progress
 
 STAGE1_DEFAULTS = {
     "backbone": "efficientnet_lite0", "aggregator": "gem", "dim": 512, "mode": "tra",

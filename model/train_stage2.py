@@ -28,13 +28,13 @@ import time
 import numpy as np
 import torch
 
-from proteus_edge.calib.ship import CoordNorm
-from proteus_edge.errors import UserError
+from proteus_edge.core.ship import CoordNorm
+from proteus_edge.core.errors import UserError
 from proteus_edge.model.data import CropTable
 from proteus_edge.model.metrics import retrieve
 from proteus_edge.model.stage2 import Stage2Model, stage2_loss
-from proteus_edge.report import progress
-from proteus_edge.views import DEFAULT_OFFSETS, place_descriptors
+from proteus_edge.core.report import progress
+from proteus_edge.core.views import DEFAULT_OFFSETS, place_descriptors
 
 STAGE2_DEFAULTS = {
     "epochs": 12, "batch": 16, "lr": 3e-4, "weight_decay": 1e-4, "warmup_frac": 0.1,
@@ -68,7 +68,7 @@ STAGE2_DEFAULTS = {
     # CPU default: an epoch is a random subset of this many tuples (bounded time on 2 cores);
     # None = every tuple every epoch, as the paper.
     "tuples_per_epoch": 1600,
-    # retrieval views (proteus_edge.views): the place descriptors stage 2 is trained and
+    # retrieval views (proteus_edge.core.views): the place descriptors stage 2 is trained and
     # evaluated with, and the edge retrieves with
     "view_offsets": DEFAULT_OFFSETS,
     # "metres": stage2.Stage2Model's unit_m = coord_norm scale / 2 (lengths enter and leave the

@@ -10,7 +10,7 @@ import importlib
 import sys
 
 from proteus_edge import __version__
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 # Modules that define `register(subparsers)`; each adds one or more subcommands.
 PART_CLIS = [

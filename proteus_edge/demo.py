@@ -21,8 +21,8 @@ import sys
 import time
 from pathlib import Path
 
-from proteus_edge.errors import UserError
-from proteus_edge.report import write_json
+from proteus_edge.core.errors import UserError
+from proteus_edge.core.report import write_json
 
 PRESETS = {
     # The sample vessel of the README.
@@ -98,19 +98,16 @@ class Steps:
 # The code each cached step runs (folders of the installed package, or a trunk module by file
 # name): a change to it re-runs the step, so cached results do not outlive the code that made
 # them. The rest of the thin trunk (proteus_edge/: CLI, XHZ reader) is left out, so a change
-# there re-runs nothing. Training walks the device's tracker (edge/tracker.py: rollouts,
+# there re-runs nothing. Training walks the device's tracker (core/tracker.py: rollouts,
 # closed-loop epoch selection), so it depends on edge/ too; views.py is the retrieval's place
 # descriptor, shared by training, eval, export and the edge.
-STEP_CODE = {"sim": ("sim", "calib"), "train": ("model", "edge", "calib", "views.py"),
-             "eval": ("model", "edge", "calib", "views.py"),
-             "export": ("export", "model", "edge", "calib", "views.py", "ort_session.py")}
+STEP_CODE = {"sim": ("sim", "calib", "core"), "train": ("model", "edge", "calib", "core"),
+             "eval": ("model", "edge", "calib", "core"),
+             "export": ("export", "model", "edge", "calib", "core")}
 
 
 def package_dir(part: str) -> Path:
-    """The folder of `proteus_edge.<part>` (or the trunk module file `part`, e.g. views.py),
-    found without importing it."""
-    if part.endswith(".py"):
-        return Path(__file__).with_name(part)
+    """The folder of `proteus_edge.<part>`, found without importing it."""
     spec = importlib.util.find_spec(f"proteus_edge.{part}")
     if spec is None or not spec.submodule_search_locations:
         raise UserError(f"proteus_edge.{part} is not installed (run `make venv`)")
@@ -131,7 +128,7 @@ def code_fingerprint(folders) -> str:
 
 def run_demo(args) -> int:
     from proteus_edge.demo_report import write_report
-    from proteus_edge.nullmodem import NullModem
+    from proteus_edge.core.nullmodem import NullModem
 
     t0 = time.monotonic()
     preset = PRESETS[args.preset]

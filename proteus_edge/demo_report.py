@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from proteus_edge.model import metrics, targets
-from proteus_edge.report import write_json
+from proteus_edge.core.report import write_json
 
 DECKS = ("L0", "L1", "L2", "L3")
 
@@ -23,7 +23,7 @@ def read_run_log(path: Path) -> dict[str, np.ndarray]:
     """Per processed frame from the run's MCAP log: estimate, stage-1 position, deck, truth."""
     from mcap.reader import make_reader
 
-    from proteus_edge.edge import topics
+    from proteus_edge.core import topics
 
     status, truth = {}, {}
     with open(path, "rb") as fh:
@@ -156,7 +156,7 @@ def write_report(out: Path, vessel: Path, times: dict, skipped: list, wall_s: fl
               "step_times_s": times, "skipped_steps": skipped, "wall_s": round(wall_s, 1)}
     figures = []
     if (out / "run.mcap").is_file() and (out / "bundle" / "map.npz").is_file():
-        from proteus_edge.calib.ship import XHZ_DECKS
+        from proteus_edge.core.ship import XHZ_DECKS
 
         m = np.load(out / "bundle" / "map.npz")
         names = np.array(XHZ_DECKS.names)[m["deck"]]

@@ -18,7 +18,7 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
-    from proteus_edge.errors import UserError
+    from proteus_edge.core.errors import UserError
     from proteus_edge.sim import difficulty, generate
 
     if args.workers < 1:

@@ -19,7 +19,7 @@ POSITIVE_M = 0.5
 
 def thumbnail(path: Path) -> np.ndarray:
     import cv2
-    from proteus_edge.xhz import read_image
+    from proteus_edge.core.xhz import read_image
 
     img = read_image(path, cv2.IMREAD_REDUCED_GRAYSCALE_4)
     t = cv2.resize(img, THUMB, interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
@@ -68,7 +68,7 @@ def _match(q_desc, q_views, db_desc, db_views, top_k: int = 5, exclude_self: boo
 
 
 def report(out: Path, inspection_runs: list[str] = ()) -> dict:
-    from proteus_edge.xhz import XHZDataset
+    from proteus_edge.core.xhz import XHZDataset
 
     out = Path(out)
     survey = XHZDataset.load(out / "survey")
@@ -78,7 +78,7 @@ def report(out: Path, inspection_runs: list[str] = ()) -> dict:
                             f"unit-norm, cosine", "positive_threshold_m": POSITIVE_M,
               "survey_test": _match(_describe(survey, q), q, db_desc, db)}
     if inspection_runs:
-        from proteus_edge.xhz import YAWS, View
+        from proteus_edge.core.xhz import YAWS, View
         full_db = [View(f, yaw) for f in survey.frames() for yaw in YAWS]
         full_desc = _describe(survey, full_db)
         result["inspection_vs_survey"] = {}

@@ -42,7 +42,7 @@ def draw_deck(vessel, runs, level: str) -> np.ndarray:
             cv2.circle(img, pts[0], 5, COLOURS[i % len(COLOURS)], -1)
     pad = np.full((60, img.shape[1], 3), 255, np.uint8)
     img = np.concatenate([pad, img])
-    from proteus_edge.calib.ship import XHZ_DECKS
+    from proteus_edge.core.ship import XHZ_DECKS
     scenes = "/".join(XHZ_DECKS.by_name(level).scenes)
     cv2.putText(img, f"{level} (scene {scenes})  1 m = {int(scale)} px, +x right, +y up",
                 (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from proteus_edge.allocator import keep_freed_memory
-from proteus_edge.calib.ship import XHZ_DECKS
+from proteus_edge.core.allocator import keep_freed_memory
+from proteus_edge.core.ship import XHZ_DECKS
 
 OUTPUTS = ("vessel.json", "survey", "runs", "recordings", "floorplans", "report.json", "DONE")
 XHZ_JPEG_QUALITY = 92
@@ -40,7 +40,7 @@ def generator_version() -> str:
 
 
 def parse_size(text: str | None) -> tuple[int, int] | None:
-    from proteus_edge.errors import UserError
+    from proteus_edge.core.errors import UserError
 
     if not text:
         return None
@@ -96,7 +96,7 @@ def _render_task(task: tuple) -> tuple:
     from proteus_edge.calib.equirect import six_views
     from proteus_edge.sim import camera
     from proteus_edge.sim.render import render_pano
-    from proteus_edge.xhz import frame_filename
+    from proteus_edge.core.xhz import frame_filename
 
     ri, frame, scene_id, x, y, z, heading, speed, yaw_rate, xhz_root = task
     run = _W["runs"][ri]
@@ -146,7 +146,7 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
          overrides: dict | None = None) -> dict:
     """Generate (or find complete) the output of `preset`; `overrides` replaces preset keys
     (experiments; recorded in the DONE marker like everything else)."""
-    from proteus_edge.report import progress, write_json
+    from proteus_edge.core.report import progress, write_json
     from proteus_edge.sim import difficulty, floorplan, presets
     from proteus_edge.sim.runs import make_runs
     from proteus_edge.sim.vessel import Vessel, VesselParams

@@ -54,7 +54,7 @@ PRESETS: dict[str, dict] = {
 
 
 def get(name: str) -> dict:
-    from proteus_edge.errors import UserError
+    from proteus_edge.core.errors import UserError
 
     if name not in PRESETS:
         raise UserError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")

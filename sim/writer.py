@@ -1,4 +1,4 @@
-"""Output writers: the XHZ layout (labels through proteus_edge.xhz.SceneWriter) and one MCAP
+"""Output writers: the XHZ layout (labels through proteus_edge.core.xhz.SceneWriter) and one MCAP
 camera log per run (foxglove.CompressedImage panoramas + ground truth), written like a real
 camera log: chunked, CRCs on, log_time = publish_time = capture time in integer nanoseconds."""
 from __future__ import annotations
@@ -8,8 +8,8 @@ import math
 import os
 from pathlib import Path
 
-from proteus_edge import topics
-from proteus_edge.xhz import SceneWriter
+from proteus_edge.core import topics
+from proteus_edge.core.xhz import SceneWriter
 
 EXTRA_COLUMNS = ["deck", "heading_deg", "cam_z", "run"]
 

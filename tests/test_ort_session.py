@@ -1,4 +1,4 @@
-"""ONNX Runtime sessions compute int8 products exactly on any CPU (proteus_edge/ort_session.py):
+"""ONNX Runtime sessions compute int8 products exactly on any CPU (core/ort_session.py):
 the fast x86 kernel saturates without VNNI, so the same bundle would give other numbers on an
 AVX2-only robot than where export validated it."""
 from __future__ import annotations
@@ -8,7 +8,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from proteus_edge.ort_session import int8_pairs_saturate, session_options
+from proteus_edge.core.ort_session import int8_pairs_saturate, session_options
 
 
 def matmul_integer(weights: np.ndarray) -> bytes:
@@ -73,7 +73,7 @@ def test_unreadable_cpu_flags_keep_the_default_kernels(tmp_path):
 
 
 def test_session_options_set_the_exact_kernels_only_where_they_are_needed(monkeypatch):
-    import proteus_edge.ort_session as mod
+    import proteus_edge.core.ort_session as mod
     monkeypatch.setattr(mod, "int8_pairs_saturate", lambda: True)
     opts = mod.session_options(3)
     assert opts.intra_op_num_threads == 3 and opts.inter_op_num_threads == 1

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from proteus_edge import __version__
-from proteus_edge.errors import UserError
-from proteus_edge.xhz import YAWS, SceneWriter, XHZDataset, split_bounds
+from proteus_edge.core.errors import UserError
+from proteus_edge.core.xhz import YAWS, SceneWriter, XHZDataset, split_bounds
 
 
 def test_cli_version_and_help():
@@ -130,7 +130,6 @@ def test_demo_steps_rerun_when_their_code_changes(tmp_path, monkeypatch):
     (src / "a.py").write_text("x = 5\n")
     assert demo.code_fingerprint([src / "a.py"]) != one
     (src / "a.py").write_text("x = 1\n")
-    assert demo.package_dir("views.py").is_file()
     assert all(demo.package_dir(p).exists() for code in demo.STEP_CODE.values() for p in code)
 
     # a step is skipped while its command and its code stay the same, and re-runs after

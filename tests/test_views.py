@@ -1,11 +1,11 @@
-"""Place descriptors (proteus_edge.views): partner rows, the mean-of-cosines property, missing
+"""Place descriptors (proteus_edge.core.views): partner rows, the mean-of-cosines property, missing
 and unavailable views, and the evaluation database that never carries a query image."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from proteus_edge.views import check_offsets, parse_offsets, partner_rows, place_descriptors, query_place
+from proteus_edge.core.views import check_offsets, parse_offsets, partner_rows, place_descriptors, query_place
 
 
 def _unit(x):

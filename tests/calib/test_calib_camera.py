@@ -17,7 +17,7 @@ from proteus_edge.calib.camera import (CameraModel, board_points, calibrate, loa
 from proteus_edge.calib.equirect import CropSpec
 from proteus_edge.calib.shipframe import ShipFrame
 from proteus_edge.cli import main
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 W, H = 640, 480
 BOARD = (9, 6)

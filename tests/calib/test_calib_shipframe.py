@@ -8,9 +8,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from proteus_edge.calib.ship import XHZ_DECKS, CoordNorm
+from proteus_edge.core.ship import XHZ_DECKS, CoordNorm
 from proteus_edge.calib.shipframe import ShipFrame
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 coord = st.floats(-2000.0, 2000.0, allow_nan=False, allow_infinity=False)
 points = arrays(np.float64, st.tuples(st.integers(2, 40), st.just(2)), elements=coord)
@@ -126,7 +126,7 @@ def test_malformed_ship_frame_dict(mangle, message):
 
 
 def test_deck_exits_are_where_the_walk_changes_deck():
-    from proteus_edge.calib.ship import deck_exits
+    from proteus_edge.core.ship import deck_exits
 
     # deck L0 along y = -75 to the stairs at x = 10, up to L1 (y = -25), back down, up again
     xy = [(x, -75.0) for x in range(11)] + [(10.0, -25.0), (9.0, -25.0), (10.0, -25.0)] + \
@@ -142,7 +142,7 @@ def test_deck_exits_are_where_the_walk_changes_deck():
 
 
 def test_deck_exits_need_one_walk():
-    from proteus_edge.calib.ship import deck_exits
+    from proteus_edge.core.ship import deck_exits
 
     # two decks recorded apart, both clocks starting at 0: no walk between them, no exits
     xy = np.array([(x, -75.0) for x in range(5)] + [(x, -25.0) for x in range(5)], float)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from proteus_edge.deploy.flash import FlashRolledBack, Layout, bundle_id, flash, rollback
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 from proteus_edge.export.bundle import generate_keypair, pack_bundle, sign_bundle
 
 NO_HEALTH = dict(health_check=None)

@@ -11,7 +11,7 @@ import pytest
 
 from proteus_edge.deploy.flash import Layout
 from proteus_edge.deploy.remote import flash_remote, parse_host
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 SSHD = shutil.which("sshd") or "/usr/sbin/sshd"
 

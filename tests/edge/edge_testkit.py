@@ -184,7 +184,7 @@ def build_bundle(out: Path, panos: list[np.ndarray], positions: list[tuple[float
     import onnxruntime as ort
 
     from proteus_edge.calib.camera import CameraModel, save_calib
-    from proteus_edge.calib.ship import XHZ_DECKS, CoordNorm
+    from proteus_edge.core.ship import XHZ_DECKS, CoordNorm
 
     out.mkdir(parents=True, exist_ok=True)
     _stage1_model(out / "stage1.onnx")
@@ -202,7 +202,7 @@ def build_bundle(out: Path, panos: list[np.ndarray], positions: list[tuple[float
     norm = CoordNorm.fit(positions_arr)
     extra = {}
     if view_offsets is not None:
-        from proteus_edge.views import partner_rows
+        from proteus_edge.core.views import partner_rows
 
         frame_of = np.repeat(np.arange(len(panos)), len(yaws))
         extra["view_partners"] = partner_rows(frame_of, np.asarray(yaw_out), view_offsets)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from edge_testkit import build_bundle, pano_image
-from proteus_edge.edge.bundle import load_bundle
+from proteus_edge.core.bundle import load_bundle
 from proteus_edge.edge.localizer import DeckVote, Localizer, LocalizerConfig
 from proteus_edge.edge.sources import Frame
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 N_L2, N_L3 = 8, 3
 # a walk: consecutive places ~1 m apart, so the tracker (gate 3 m) accepts them as one track

@@ -16,10 +16,10 @@ from mcap.stream_reader import StreamReader
 from mcap.records import Chunk
 from mcap_protobuf.decoder import DecoderFactory
 
-from proteus_edge.edge import topics
+from proteus_edge.core import topics
 from proteus_edge.edge.mcap_log import McapLog, recover
 from proteus_edge.edge.sources import GroundTruth
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 
 def _read_all(path):
@@ -82,7 +82,7 @@ def test_chunks_close_on_time_even_when_small(tmp_path):
 LOGGER_CHILD = textwrap.dedent("""
     import sys, time
     from proteus_edge.edge.mcap_log import McapLog
-    from proteus_edge.edge import topics
+    from proteus_edge.core import topics
     log = McapLog(sys.argv[1], chunk_bytes=1 << 20, chunk_seconds=0.5)
     i = 0
     print("ready", flush=True)

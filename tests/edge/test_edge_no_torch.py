@@ -16,7 +16,7 @@ FORBIDDEN = ("torch", "kornia", "timm")
 def test_edge_modules_exist():
     names = {m.name for m in pkgutil.iter_modules(edge_pkg.__path__)}
     assert {"sources", "source_mcap", "source_folder", "source_v4l2", "source_oak", "mcap_log",
-            "serial_out", "localizer", "runtime", "cli", "bundle"} <= names
+            "serial_out", "localizer", "runtime", "cli"} <= names
 
 
 def test_importing_every_edge_module_and_run_help_never_imports_torch():

@@ -1,4 +1,4 @@
-"""Retrieval over several panorama views on the edge (proteus_edge.views): two places whose
+"""Retrieval over several panorama views on the edge (proteus_edge.core.views): two places whose
 front views are the same image (a repeating corridor) are told apart by the view behind; a
 perspective frame keeps the single crop; a bundle whose map lacks the views is refused."""
 from __future__ import annotations
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from edge_testkit import build_bundle, crop_for_map, pano_image
-from proteus_edge.edge.bundle import load_bundle
+from proteus_edge.core.bundle import load_bundle
 from proteus_edge.edge.localizer import Localizer, LocalizerConfig
 from proteus_edge.edge.sources import Frame
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 W, H = 512, 256
 BACK = 110       # columns at each edge of the pano: azimuths beyond ±(180 - 77)°, the view behind

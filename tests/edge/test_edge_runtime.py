@@ -16,7 +16,7 @@ import pytest
 from mcap.reader import make_reader
 
 from edge_testkit import build_bundle, pano_image, truth_xy, write_recording
-from proteus_edge.edge import topics
+from proteus_edge.core import topics
 from proteus_edge.firmware_bridge import protocol
 
 N = 12

@@ -10,7 +10,7 @@ import tty
 import pytest
 
 from proteus_edge.edge.serial_out import SerialFeed, parse_serial_url
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 from proteus_edge.firmware_bridge import protocol
 
 

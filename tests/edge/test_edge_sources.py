@@ -12,7 +12,7 @@ import pytest
 from edge_testkit import T0_NS, jpeg, pano_image, truth_xy, write_recording
 from proteus_edge.edge.sources import (jpeg_size, min_pano_width_for_crop, open_source,
                                        parse_speed, reduce_factor)
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 
 def test_mcap_replay_carries_ground_truth_and_skips_a_corrupt_jpeg(tmp_path):
@@ -106,7 +106,7 @@ def test_replay_is_paced_on_the_monotonic_clock(tmp_path):
 
 
 def test_xhz_folder_replay_with_labels_and_a_broken_file(tmp_path):
-    from proteus_edge.xhz import SceneWriter
+    from proteus_edge.core.xhz import SceneWriter
 
     writer = SceneWriter(tmp_path / "survey", "008", extra_columns=["heading_deg"])
     for i in range(4):

@@ -18,7 +18,7 @@ import pytest
 from mcap.reader import make_reader
 
 from edge_testkit import build_bundle
-from proteus_edge.edge import topics
+from proteus_edge.core import topics
 from proteus_edge.firmware_bridge import protocol
 
 pytestmark = pytest.mark.slow
@@ -35,7 +35,7 @@ def tiny(tmp_path_factory):
         subprocess.run([sys.executable, "-m", "proteus_edge", "sim", "--preset", "tiny", "--seed",
                         "0", "--out", str(out)], check=True, timeout=900,
                        env=dict(os.environ, PROTEUS_NO_PROGRESS="1"), capture_output=True)
-    from proteus_edge.xhz import XHZDataset, read_image
+    from proteus_edge.core.xhz import XHZDataset, read_image
 
     ds = XHZDataset.load(out / "survey")
     frames = ds.frames()

@@ -1,10 +1,10 @@
-"""The closed-loop tracker (edge/tracker.py): re-ranking by the track, a wrong start dropped,
+"""The closed-loop tracker (core/tracker.py): re-ranking by the track, a wrong start dropped,
 a contradicted start discarded, the history cleared on a deck switch. Pure numpy, no models."""
 from __future__ import annotations
 
 import numpy as np
 
-from proteus_edge.edge.tracker import Tracker, TrackerConfig
+from proteus_edge.core.tracker import Tracker, TrackerConfig
 
 # map: a corridor on deck 1 (x = 0..19 m, y = 0) and its look-alike on deck 2 (y = 50)
 POS = np.array([(float(x), 0.0) for x in range(20)] + [(float(x), 50.0) for x in range(20)])

@@ -33,7 +33,7 @@ def tiny_xhz(tmp_path_factory):
 def tiny_models(tiny_xhz, tmp_path_factory):
     import torch
 
-    from proteus_edge.calib.ship import CoordNorm
+    from proteus_edge.core.ship import CoordNorm
     from proteus_edge.model.data import load_survey
     from proteus_edge.model.stage1 import Stage1Model, save_stage1
     from proteus_edge.model.stage2 import Stage2Model, save_stage2

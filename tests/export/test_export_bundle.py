@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 from proteus_edge.export.bundle import pack_bundle
 from proteus_edge.export.main import export
 
@@ -79,7 +79,7 @@ def test_selftest_frames_follow_the_camera(tiny_xhz, tmp_path):
     it retrieves with, at the map's crop size."""
     from proteus_edge.export.main import _write_selftest_frames
     from proteus_edge.model.data import crop_table, load_survey
-    from proteus_edge.xhz import read_image
+    from proteus_edge.core.xhz import read_image
 
     ds = load_survey(tiny_xhz)
     table = crop_table(ds)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 from proteus_edge.export.validate import validate_stage1_onnx
 
 

@@ -7,7 +7,7 @@ import pytest
 pytest.importorskip("pymavlink", reason="the [mavlink] extra is not installed")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from proteus_edge.errors import UserError  # noqa: E402
+from proteus_edge.core.errors import UserError  # noqa: E402
 from proteus_edge.firmware_bridge.mavlink import MavlinkOutput, ship_to_ned  # noqa: E402
 from proteus_edge.firmware_bridge.protocol import Pose  # noqa: E402
 

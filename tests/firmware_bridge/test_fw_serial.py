@@ -12,7 +12,7 @@ import tty
 import pytest
 
 from proteus_edge.cli import main
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 from proteus_edge.firmware_bridge import protocol as P
 from proteus_edge.firmware_bridge.link import Link, open_serial, parse_serial_url
 

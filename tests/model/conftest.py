@@ -1,7 +1,7 @@
 """A tiny synthetic XHZ dataset for the model tests: panoramas are smooth random textures
 (random Fourier features of view direction and position, so nearby places look alike and far
 ones do not), cropped into the six views with calib.equirect.six_views, written with
-proteus_edge.xhz.SceneWriter. Layout as the sim's: ROOT/survey/<scene>/…, ROOT/runs/<run>/<scene>/…
+proteus_edge.core.xhz.SceneWriter. Layout as the sim's: ROOT/survey/<scene>/…, ROOT/runs/<run>/<scene>/…
 """
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from proteus_edge.calib.equirect import pano_rays, six_views
-from proteus_edge.calib.ship import XHZ_DECKS
-from proteus_edge.xhz import SceneWriter
+from proteus_edge.core.ship import XHZ_DECKS
+from proteus_edge.core.xhz import SceneWriter
 
 os.environ.setdefault("PROTEUS_NO_PROGRESS", "1")
 

@@ -13,7 +13,7 @@ from proteus_edge.cli import main as cli
 from proteus_edge.model.data import crop_table, load_survey
 from proteus_edge.model.stage1 import load_stage1
 from proteus_edge.model.stage2 import load_stage2
-from proteus_edge.xhz import XHZDataset
+from proteus_edge.core.xhz import XHZDataset
 
 pytestmark = pytest.mark.slow   # ~45 s: trains both stages on the tiny fixture
 
@@ -55,7 +55,7 @@ def test_models_folder_contract(trained):
     # CoordNorm was fitted on the survey: its positions map into [-1, 1]
     ds = XHZDataset.load(data / "survey")
     xy = np.array([[fr.x, fr.y] for fr in ds.frames()])
-    from proteus_edge.calib.ship import CoordNorm
+    from proteus_edge.core.ship import CoordNorm
     n = CoordNorm.from_dict(s2["coord_norm"]).normalize(xy)
     assert n.min() >= -1 - 1e-9 and n.max() <= 1 + 1e-9
 

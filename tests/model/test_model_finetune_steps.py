@@ -1,6 +1,6 @@
 """Stage-1 fine-tuning speed-ups that must not change the result: each distinct positive /
 negative row through the tail once (train_stage1.step_descriptors) gives the loss and gradients
-of one pass per row; glibc keeps freed memory (proteus_edge.allocator, allocation policy only)."""
+of one pass per row; glibc keeps freed memory (proteus_edge.core.allocator, allocation policy only)."""
 from __future__ import annotations
 
 import numpy as np
@@ -49,7 +49,7 @@ def test_deduplicated_step_matches_one_pass_per_row():
 
 def test_keep_freed_memory_takes_effect_on_glibc():
     import platform
-    from proteus_edge.allocator import keep_freed_memory
+    from proteus_edge.core.allocator import keep_freed_memory
 
     if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
         assert keep_freed_memory() is True

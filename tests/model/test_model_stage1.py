@@ -10,7 +10,7 @@ import timm
 import torch
 
 from proteus_edge.calib.equirect import CropSpec, crop
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 from proteus_edge.model.backbones import lite0_weights_path
 from proteus_edge.model.crops_torch import augment, crop_batch
 from proteus_edge.model.encode import SplitStage1

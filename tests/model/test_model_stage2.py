@@ -176,7 +176,7 @@ def test_sincos_azimuths_are_periodic_and_degrees_are_not():
 
 
 def test_unknown_yaw_encoding_is_refused():
-    from proteus_edge.errors import UserError
+    from proteus_edge.core.errors import UserError
     with pytest.raises(UserError, match="yaw encoding"):
         Stage2Model(F, dim=48, heads=4, yaw_encoding="radians")
 
@@ -202,7 +202,7 @@ def test_local_geometry_frame_moves_with_the_references_and_world_does_not():
 def test_local_geometry_frame_keeps_the_loc_ablation_global_and_is_saved(tmp_path):
     """w/o Loc has no local frame, so it keeps the paper's inputs; a saved model keeps its frame;
     an unknown frame is refused."""
-    from proteus_edge.errors import UserError
+    from proteus_edge.core.errors import UserError
     args = inputs()
     with torch.no_grad():
         assert torch.equal(small("loc", geo_frame="local")(*args)[0], small("loc")(*args)[0])

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from proteus_edge.calib.ship import CoordNorm
-from proteus_edge.errors import UserError
+from proteus_edge.core.ship import CoordNorm
+from proteus_edge.core.errors import UserError
 from proteus_edge.model.data import CropTable
 from proteus_edge.model.evaluate import rollout_errors
 from proteus_edge.model.stage2 import Stage2Model

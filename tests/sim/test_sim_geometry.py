@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from proteus_edge.calib.equirect import CropSpec, crop, six_views
-from proteus_edge.calib.ship import XHZ_DECKS
+from proteus_edge.core.ship import XHZ_DECKS
 from proteus_edge.sim import camera, generate, presets
 from proteus_edge.sim.render import Lighting, RenderScene, render_pano
 from proteus_edge.sim.runs import make_runs

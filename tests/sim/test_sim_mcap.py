@@ -9,8 +9,8 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from proteus_edge import topics
-from proteus_edge.xhz import XHZDataset
+from proteus_edge.core import topics
+from proteus_edge.core.xhz import XHZDataset
 
 
 def _read(path):

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from proteus_edge.calib.ship import XHZ_DECKS
-from proteus_edge.xhz import YAWS, XHZDataset
+from proteus_edge.core.ship import XHZ_DECKS
+from proteus_edge.core.xhz import YAWS, XHZDataset
 
 SCENES = {"008", "011", "012", "013", "014", "018"}
 

@@ -52,7 +52,7 @@ import numpy as np
 @dataclass
 class TrackerConfig:
     # Consecutive frames voting for another deck before it flips. Measured on the demo vessel
-    # with front-and-back retrieval (proteus_edge.views; `proteus-edge eval`, closed-loop
+    # with front-and-back retrieval (proteus_edge.core.views; `proteus-edge eval`, closed-loop
     # stage-2 mean): 3 / 4 / 5 / 6 / 8 frames give separate-run 9.64 / 2.49 / 2.58 / 2.68 /
     # 2.87 m (one inspection run flips to a look-alike deck at 3 and the deck-exit rule then
     # holds it there); the survey's val and test splits are the same at all of them. With the

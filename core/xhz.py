@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator
 
-from proteus_edge.calib.ship import XHZ_DECKS, DeckTable
-from proteus_edge.errors import UserError
+from proteus_edge.core.ship import XHZ_DECKS, DeckTable
+from proteus_edge.core.errors import UserError
 
 YAWS = (0, 60, 120, 180, 240, 300)
 SPLITS = ("train", "val", "test")

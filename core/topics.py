@@ -32,3 +32,13 @@ GROUND_TRUTH_INFO_SCHEMA = {
     },
     "required": ["deck", "scene", "frame", "heading_deg"],
 }
+
+# What `proteus-edge run --log` writes.
+EST_POSE = "/localization/pose"            # foxglove.PoseInFrame, frame "ship"
+EST_DECK = "/localization/deck"            # JSON {"deck", "deck_index", "switched"}
+EST_STATUS = "/localization/status"        # JSON status, confidence, latencies, reference
+DIAGNOSTICS = "/diagnostics"               # JSON counters: dropped frames, decode failures, serial
+SERIAL_LINK = "/serial/link"               # JSON serial link state changes
+LOG_GROUND_TRUTH_POSE = GROUND_TRUTH_POSE  # carried through from a replay
+LOG_GROUND_TRUTH_INFO = GROUND_TRUTH_INFO
+THUMBNAIL = "/camera/thumbnail"            # foxglove.CompressedImage, low rate, optional

@@ -13,7 +13,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from proteus_edge.errors import UserError
+from proteus_edge.core.errors import UserError
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -126,13 +126,13 @@ class Bundle:
 
     @property
     def coord_norm(self):
-        from proteus_edge.calib.ship import CoordNorm
+        from proteus_edge.core.ship import CoordNorm
 
         return CoordNorm.from_dict(self.manifest["coord_norm"])
 
     @property
     def decks(self):
-        from proteus_edge.calib.ship import DeckTable
+        from proteus_edge.core.ship import DeckTable
 
         return DeckTable.from_dict(self.manifest["decks"])
 

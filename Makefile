@@ -19,8 +19,10 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q $(PIP_FLAGS) -e '.[$(EXTRAS)]'
 	@touch $@
 
-# Debian packages the tests use for real: sshd + rsync (flashing over SSH), cmake + ninja (C).
-SYSDEPS := sshd:openssh-server rsync:rsync cmake:cmake ninja:ninja-build
+# Debian packages the tests use for real: sshd + rsync (flashing over SSH), cmake + ninja (C),
+# clang (the parser's libFuzzer test), systemd-analyze (the unit's verify and sandbox score).
+SYSDEPS := sshd:openssh-server rsync:rsync cmake:cmake ninja:ninja-build clang:clang \
+           systemd-analyze:systemd
 sysdeps:
 	@missing=""; for d in $(SYSDEPS); do cmd=$${d%%:*}; pkg=$${d#*:}; \
 	  command -v $$cmd >/dev/null 2>&1 || [ -x /usr/sbin/$$cmd ] || missing="$$missing $$pkg"; done; \
@@ -35,9 +37,9 @@ test: sysdeps test-c test-py
 test-py: venv
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
-# The portable C decoder of the firmware bridge, built with warnings as errors and sanitizers.
-# With clang present, ctest also fuzzes the parser for 10 s.
-test-c:
+# The portable C decoder of the firmware bridge, built with warnings as errors and sanitizers;
+# ctest also fuzzes the parser for 10 s (and fails where clang cannot build the fuzz target).
+test-c: sysdeps
 	cmake -S firmware_bridge/c -B build/firmware_bridge -G Ninja -DCMAKE_BUILD_TYPE=Debug >/dev/null
 	cmake --build build/firmware_bridge
 	ctest --test-dir build/firmware_bridge --output-on-failure

@@ -62,13 +62,38 @@ add_test(NAME example_firmware
 set_tests_properties(example_firmware PROPERTIES FIXTURES_REQUIRED golden_stream
   PASS_REGULAR_EXPRESSION "summary frames_ok=17 crc_errors=[0-9]+ framing_errors=[0-9]+ unknown_types=0 malformed=0 oversize=0")
 
-# libFuzzer needs clang. With it, the fuzz target is built and fuzzed for 10 s as a test;
-# `make fuzz` at the repository root installs clang if needed and runs it longer.
-option(PFB_FUZZ "Build the libFuzzer target and its short ctest when clang is found" ON)
+# libFuzzer needs clang (`make sysdeps` installs it). The fuzz target is built and fuzzed for
+# 10 s as a test; `make fuzz` runs it longer. Where clang is missing or cannot build a libFuzzer
+# program, ctest fails the fuzz test with the reason rather than leaving it out. PFB_FUZZ=OFF
+# (a firmware-only build) is the one way to go without it.
+option(PFB_FUZZ "Build the libFuzzer target and fuzz the parser for 10 s in ctest" ON)
 if(PFB_FUZZ)
-  find_program(PFB_CLANG NAMES clang clang-16 clang-15 clang-14)
+  find_program(PFB_CLANG NAMES clang clang-19 clang-18 clang-17 clang-16 clang-15 clang-14
+               DOC "clang that builds the libFuzzer target")
+  set(PFB_FUZZ_PROBLEM "")
+  if(NOT PFB_CLANG OR NOT EXISTS "${PFB_CLANG}")
+    set(PFB_FUZZ_PROBLEM "clang not found (PFB_CLANG=${PFB_CLANG}); `make sysdeps` installs it")
+  else()
+    # A clang without compiler-rt's libFuzzer fails here, at configure time, not mid-build.
+    set(probe ${CMAKE_CURRENT_BINARY_DIR}/fuzz_probe)
+    file(WRITE ${probe}.c "#include <stddef.h>\n#include <stdint.h>\n"
+         "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n);\n"
+         "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n) { (void)d; (void)n; return 0; }\n")
+    execute_process(COMMAND ${PFB_CLANG} -fsanitize=fuzzer,address,undefined ${probe}.c -o ${probe}
+                    RESULT_VARIABLE probe_rc ERROR_VARIABLE probe_err OUTPUT_QUIET)
+    if(NOT probe_rc EQUAL 0)
+      string(STRIP "${probe_err}" probe_err)
+      string(REGEX REPLACE "[\n;]+" " | " probe_err "${probe_err}")   # one ctest argument
+      set(PFB_FUZZ_PROBLEM "${PFB_CLANG} cannot build a libFuzzer program: ${probe_err}")
+    endif()
+  endif()
 endif()
-if(PFB_FUZZ AND PFB_CLANG)
+if(PFB_FUZZ AND PFB_FUZZ_PROBLEM)
+  message(WARNING "the libFuzzer target is not built and ctest's fuzz_parser_10s will fail: "
+                  "${PFB_FUZZ_PROBLEM}")
+  add_test(NAME fuzz_parser_10s COMMAND ${CMAKE_COMMAND} "-DWHY=${PFB_FUZZ_PROBLEM}"
+           -P ${CMAKE_CURRENT_SOURCE_DIR}/fuzz/unavailable.cmake)
+elseif(PFB_FUZZ)
   set(PFB_FUZZ_BIN ${CMAKE_CURRENT_BINARY_DIR}/pfb_fuzz)
   add_custom_command(
     OUTPUT ${PFB_FUZZ_BIN}
@@ -88,6 +113,5 @@ if(PFB_FUZZ AND PFB_CLANG)
   add_test(NAME fuzz_parser_10s COMMAND ${PFB_FUZZ_BIN} -max_total_time=10 -seed=1 -print_final_stats=1 ${PFB_CORPUS})
   set_tests_properties(fuzz_parser_10s PROPERTIES FIXTURES_REQUIRED fuzz_seeds TIMEOUT 60)
 else()
-  message(STATUS "clang not found (or PFB_FUZZ=OFF): the libFuzzer target and its 10 s ctest "
-                 "are not built (`make fuzz` installs clang)")
+  message(STATUS "PFB_FUZZ=OFF: no libFuzzer target and no fuzz test")
 endif()

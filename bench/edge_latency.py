@@ -79,7 +79,7 @@ def build_standin(out: Path, map_size: int) -> None:
     from proteus_edge.calib.equirect import CropSpec, crop
     from proteus_edge.core.ship import XHZ_DECKS, CoordNorm
     from proteus_edge.export import onnx_export as ox
-    from proteus_edge.export.bundle import write_manifest
+    from proteus_edge.core.bundle import write_manifest
     from proteus_edge.export.quantize import quantize_model
     from proteus_edge.model.stage1 import Stage1Model
     from proteus_edge.model.stage2 import Stage2Model

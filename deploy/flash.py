@@ -11,25 +11,26 @@ On the device (or under --root in tests):
 
 A robot may lose power at any instant; at every instant `current` points to a complete,
 verified release, because the new release is only renamed into place after its checks pass and
-the switch is a single rename of a symlink.
+the switch is a single rename of a symlink. The incoming bundle, a directory or a .tar, is
+read under the bundle rules of core/bundle.py (unpack_bundle) and always verified, also when its
+release is installed already; the release id is that of the verified manifest.
 """
 from __future__ import annotations
 
 import errno
 import fcntl
-import hashlib
 import json
 import os
 import shutil
 import subprocess
 import sys
-import tarfile
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from proteus_edge.core.bundle import fsync_dir, load_bundle, unpack_bundle
 from proteus_edge.core.errors import UserError
 
 APP_DIR = Path("opt/proteus-edge")
@@ -75,14 +76,6 @@ class Layout:
         _atomic_write(self.state_file, json.dumps({"history": history}, indent=2) + "\n")
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "w") as fh:
@@ -90,7 +83,7 @@ def _atomic_write(path: Path, text: str) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
 
 
 @contextmanager
@@ -100,63 +93,6 @@ def _locked(layout: Layout):
     with open(layout.base / ".lock", "w") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         yield
-
-
-def bundle_id(bundle: Path) -> str:
-    """Release name: sha256 of the bundle's manifest (which lists the sha256 of every file)."""
-    if bundle.is_dir():
-        data = (bundle / "manifest.json").read_bytes()
-    else:
-        with tarfile.open(bundle) as tar:
-            member = next((m for m in tar.getmembers()
-                           if Path(m.name).name == "manifest.json" and m.isfile()), None)
-            if member is None:
-                raise UserError(f"{bundle} holds no manifest.json: not a proteus-edge bundle")
-            data = tar.extractfile(member).read()
-    return hashlib.sha256(data).hexdigest()[:16]
-
-
-def _copy_bundle(bundle: Path, dest: Path) -> None:
-    """Copy a bundle directory or tar into dest, fsyncing every file."""
-    dest.mkdir(parents=True)
-    if bundle.is_dir():
-        for src in sorted(bundle.rglob("*")):
-            target = dest / src.relative_to(bundle)
-            if src.is_dir():
-                target.mkdir(exist_ok=True)
-            elif src.is_file():
-                with open(src, "rb") as fi, open(target, "wb") as fo:
-                    shutil.copyfileobj(fi, fo, 1 << 20)
-                    fo.flush()
-                    os.fsync(fo.fileno())
-    else:
-        with tarfile.open(bundle) as tar:
-            members = tar.getmembers()
-            # A bundle tar may hold a top-level folder; strip it so files land in dest.
-            prefix = os.path.commonpath([m.name for m in members]) if len(members) > 1 else ""
-            if prefix and any(m.name == prefix and m.isfile() for m in members):
-                prefix = ""
-            for m in members:
-                if not (m.isfile() or m.isdir()):
-                    raise UserError(f"{bundle}: {m.name} is neither a file nor a folder")
-                rel = os.path.relpath(m.name, prefix) if prefix else m.name
-                if rel.startswith("..") or os.path.isabs(rel):
-                    raise UserError(f"{bundle}: unsafe path {m.name} in tar")
-                if rel == ".":
-                    continue
-                m.name = rel
-                tar.extract(m, dest, filter="data")
-        for f in dest.rglob("*"):
-            if f.is_file():
-                with open(f, "rb+") as fh:
-                    os.fsync(fh.fileno())
-    _fsync_dir(dest)
-
-
-def default_verify(path: Path, key: Path | None) -> None:
-    from proteus_edge.core.bundle import load_bundle
-
-    load_bundle(path, key=key)
 
 
 def default_health_check(release: Path, threads: int = 1) -> tuple[bool, str]:
@@ -179,7 +115,7 @@ def _switch(layout: Layout, release_id: str | None) -> None:
         tmp.unlink(missing_ok=True)
         os.symlink(Path("releases") / release_id, tmp)
         os.replace(tmp, layout.current)
-    _fsync_dir(layout.base)
+    fsync_dir(layout.base)
 
 
 def _clean_staging(layout: Layout) -> list[str]:
@@ -207,7 +143,6 @@ def _prune(layout: Layout, keep: int) -> list[str]:
 
 
 def flash(bundle: Path, root: Path, key: Path | None = None, keep: int = 3,
-          verify: Callable[[Path, Path | None], None] = default_verify,
           health_check: Callable[[Path], tuple[bool, str]] | None = default_health_check,
           log: Callable[[str], None] = lambda s: None) -> dict:
     bundle, layout = Path(bundle), Layout(Path(root))
@@ -219,40 +154,46 @@ def flash(bundle: Path, root: Path, key: Path | None = None, keep: int = 3,
     report: dict = {"bundle": str(bundle), "root": str(layout.root)}
     with _locked(layout):
         report["stale_staging_removed"] = _clean_staging(layout)
-        rid = bundle_id(bundle)
-        report["release"] = rid
         previous = layout.current_release()
         report["previous"] = previous
-        final = layout.releases / rid
         layout.releases.mkdir(parents=True, exist_ok=True)
+        layout.staging.mkdir(parents=True, exist_ok=True)
+        # The incoming bundle is always unpacked and verified, even when its id is installed
+        # already: the id comes from the verified manifest, never from the bundle as given.
+        stage = layout.staging / f"incoming.{os.getpid()}"
+        try:
+            log(f"copying {bundle} -> {stage}")
+            unpack_bundle(bundle, stage)
+            log("verifying checksums and signature")
+            rid = load_bundle(stage, key=key).id
+        except OSError as exc:
+            shutil.rmtree(stage, ignore_errors=True)
+            why = "no space left on device" if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG) \
+                else exc.strerror or str(exc)
+            raise UserError(f"copying the bundle failed ({why}); the running release "
+                            f"{previous or '(none)'} is untouched") from None
+        except UserError as exc:
+            shutil.rmtree(stage, ignore_errors=True)
+            # Name the user's bundle, not our staging copy, in the message.
+            raise UserError(str(exc).replace(str(stage), str(bundle))
+                            + f"; the running release {previous or '(none)'} is untouched") from None
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            raise
+        report["release"] = rid
+        final = layout.releases / rid
         installed_now = not final.is_dir()
-        if not installed_now:
-            log(f"release {rid} already installed; verifying it again")
-            verify(final, key)
-        else:
-            stage = layout.staging / f"{rid}.{os.getpid()}"
-            layout.staging.mkdir(parents=True, exist_ok=True)
-            try:
-                log(f"copying {bundle} -> {stage}")
-                _copy_bundle(bundle, stage)
-                log("verifying checksums and signature")
-                verify(stage, key)
-            except OSError as exc:
-                shutil.rmtree(stage, ignore_errors=True)
-                why = "no space left on device" if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG) \
-                    else exc.strerror or str(exc)
-                raise UserError(f"copying the bundle failed ({why}); the running release "
-                                f"{previous or '(none)'} is untouched") from None
-            except UserError as exc:
-                shutil.rmtree(stage, ignore_errors=True)
-                # Name the user's bundle, not our staging copy, in the message.
-                raise UserError(str(exc).replace(str(stage), str(bundle))
-                                + f"; the running release {previous or '(none)'} is untouched") from None
-            except BaseException:
-                shutil.rmtree(stage, ignore_errors=True)
-                raise
+        if installed_now:
             os.rename(stage, final)
-            _fsync_dir(layout.releases)
+            fsync_dir(layout.releases)
+        else:
+            shutil.rmtree(stage)
+            log(f"release {rid} already installed; verifying the installed copy too")
+            try:
+                load_bundle(final, key=key)
+            except UserError as exc:
+                raise UserError(f"{exc}; the installed copy of release {rid} is damaged, "
+                                f"nothing was switched") from None
         _switch(layout, rid)
         history = [h for h in layout.history() if h != rid] + [rid]
         layout.write_history(history)

@@ -8,7 +8,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from proteus_edge.deploy.flash import bundle_id
+from proteus_edge.core.bundle import MANIFEST, bundle_id, sha256_file
 from proteus_edge.core.errors import UserError
 
 
@@ -18,6 +18,16 @@ def parse_host(host: str) -> tuple[str, int]:
     if not target or (port and not port.isdigit()):
         raise UserError(f"bad --host {host!r}: expected user@robot[:port]")
     return target, int(port) if port else 22
+
+
+def upload_name(bundle: Path) -> str:
+    """A name for the uploaded copy from its content, so a retried upload resumes into the same
+    place; the robot's flash verifies the copy and names the release from its manifest."""
+    if bundle.is_dir():
+        if not (bundle / MANIFEST).is_file():
+            raise UserError(f"{bundle} has no {MANIFEST}: not a proteus-edge bundle")
+        return bundle_id((bundle / MANIFEST).read_bytes())
+    return sha256_file(bundle)[:16]
 
 
 class Remote:
@@ -66,7 +76,7 @@ def flash_remote(bundle: Path, host: str, root: str = "/", key: Path | None = No
         bundle = Path(bundle)
         if not bundle.exists():
             raise UserError(f"bundle {bundle} does not exist")
-        rid = bundle_id(bundle)
+        rid = upload_name(bundle)
         incoming = f"{base}/.incoming/{rid}" + ("" if bundle.is_dir() else ".tar")
         remote.run(["mkdir", "-p", f"{base}/.incoming" + (f"/{rid}" if bundle.is_dir() else "")])
         remote.copy(bundle, incoming)

@@ -29,8 +29,8 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from proteus_edge.calib.equirect import CropSpec, crop_maps
-from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUTS, STAGE2_OUTPUT,
-                                      Bundle)
+from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_OUTPUT, STAGE2_OUTPUTS,
+                                      Bundle, check_model_io)
 from proteus_edge.core.tracker import DeckVote, Tracker, TrackerConfig  # noqa: F401 (re-export)
 from proteus_edge.core.errors import UserError
 from proteus_edge.core.ort_session import session_options
@@ -237,29 +237,16 @@ class Localizer:
 
     def _check_sessions(self) -> None:
         where = f"bundle {self.bundle.path}"
-        s1_in = [i.name for i in self.stage1.get_inputs()]
-        s1_out = [o.name for o in self.stage1.get_outputs()]
-        if s1_in != [STAGE1_INPUT]:
-            raise UserError(f"{where}: stage1.onnx inputs are {s1_in}, contract says "
-                            f"[{STAGE1_INPUT!r}]")
-        missing = [n for n in STAGE1_OUTPUTS if n not in s1_out]
-        if missing:
-            raise UserError(f"{where}: stage1.onnx lacks output(s) {missing} (has {s1_out})")
+        check_model_io(self.stage1, 1, f"{where}: stage1.onnx")
         shape = self.stage1.get_inputs()[0].shape
         want = [3, self.spec0.height, self.spec0.width]
         if len(shape) != 4 or any(isinstance(s, int) and s != v for s, v in zip(shape[1:], want)):
             raise UserError(f"{where}: stage1.onnx input shape {shape} does not take the "
                             f"manifest's crop [N, 3, {want[1]}, {want[2]}]")
-        s2_in = sorted(i.name for i in self.stage2.get_inputs())
-        if s2_in != sorted(STAGE2_INPUTS):
-            raise UserError(f"{where}: stage2.onnx inputs are {s2_in}, contract says "
-                            f"{sorted(STAGE2_INPUTS)}")
-        s2_out = [o.name for o in self.stage2.get_outputs()]
-        if STAGE2_OUTPUT not in s2_out:
-            raise UserError(f"{where}: stage2.onnx has no {STAGE2_OUTPUT!r} output")
+        _, s2_out = check_model_io(self.stage2, 2, f"{where}: stage2.onnx")
         # p_init and the similarity weights, when the graph has them, feed the calibrated
         # confidence (manifest "confidence", fitted by model/confidence.py)
-        self._stage2_outputs = [STAGE2_OUTPUT] + [n for n in ("p_init", "weights") if n in s2_out]
+        self._stage2_outputs = [STAGE2_OUTPUT] + [n for n in STAGE2_OUTPUTS[1:] if n in s2_out]
         self._stage2_extra: dict = {}
         cal = self.bundle.manifest.get("confidence") \
             if {"p_init", "weights"} <= set(self._stage2_outputs) else None

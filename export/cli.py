@@ -3,10 +3,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tarfile
 from dataclasses import replace
-import tempfile
-from contextlib import contextmanager
 from pathlib import Path
 
 from proteus_edge.core.report import write_json
@@ -71,26 +68,8 @@ def register(sub) -> None:
     i.set_defaults(func=run_info)
 
 
-@contextmanager
-def opened_bundle(path: Path):
-    """A bundle directory as it is, or a .tar unpacked into a temporary directory."""
-    from proteus_edge.core.errors import UserError
-
-    if path.is_dir():
-        yield path
-        return
-    if not path.is_file():
-        raise UserError(f"bundle {path} does not exist")
-    if not tarfile.is_tarfile(path):
-        raise UserError(f"{path} is neither a bundle directory nor a .tar")
-    with tempfile.TemporaryDirectory(prefix="proteus-bundle-") as tmp:
-        with tarfile.open(path) as tar:
-            tar.extractall(tmp, filter="data")
-        yield Path(tmp)
-
-
 def run_export(args) -> int:
-    from proteus_edge.export.bundle import pack_bundle
+    from proteus_edge.core.bundle import pack_bundle
     from proteus_edge.export.main import ExportToleranceError, export
     from proteus_edge.export.quantize import QuantSettings
 
@@ -115,8 +94,9 @@ def run_export(args) -> int:
     return 0
 
 
+# core.bundle (jsonschema, cryptography, numpy) is imported in the handlers: `--help` stays fast.
 def run_keygen(args) -> int:
-    from proteus_edge.export.bundle import generate_keypair
+    from proteus_edge.core.bundle import generate_keypair
 
     private, public = generate_keypair(args.key)
     print(f"private key: {private} (keep it secret)\npublic key:  {public} (give it to flash --key)")
@@ -125,11 +105,10 @@ def run_keygen(args) -> int:
 
 
 def run_verify(args) -> int:
-    from proteus_edge.core.bundle import load_bundle
+    from proteus_edge.core.bundle import opened_bundle
 
-    with opened_bundle(args.bundle) as path:
-        bundle = load_bundle(path, key=args.key)
-    files = bundle.manifest["files"]
+    with opened_bundle(args.bundle, key=args.key) as bundle:   # a .tar: checked unpacked
+        files = bundle.manifest["files"]
     sig = ("signature verified" if bundle.signature_verified
            else "signed (no --key given, signature not checked)" if bundle.signed else "unsigned")
     print(f"{args.bundle}: OK, release {bundle.id}, {len(files)} files verified, {sig}")
@@ -139,11 +118,10 @@ def run_verify(args) -> int:
 
 
 def run_info(args) -> int:
-    from proteus_edge.core.bundle import load_bundle
+    from proteus_edge.core.bundle import opened_bundle
 
-    with opened_bundle(args.bundle) as path:
-        bundle = load_bundle(path)
-    m = bundle.manifest
+    with opened_bundle(args.bundle) as bundle:
+        m = bundle.manifest
     summary = {
         "release": bundle.id, "format_version": m["format_version"],
         "precision": m.get("precision"), "crop": m["crop"], "coord_norm": m["coord_norm"],

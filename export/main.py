@@ -130,7 +130,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
     from proteus_edge.core.ship import CoordNorm, XHZ_DECKS
     from proteus_edge.calib.shipframe import ShipFrame
     from proteus_edge.export import onnx_export as ox
-    from proteus_edge.export.bundle import sign_bundle, write_manifest
+    from proteus_edge.core.bundle import sign_bundle, write_manifest
     from proteus_edge.export.validate import validate_stage1_onnx
     from proteus_edge.model.data import crop_table, load_survey, load_view
     from proteus_edge.model.evaluate import survey_exits

@@ -10,15 +10,15 @@ from pathlib import Path
 
 import onnx
 import torch
+from onnxruntime.quantization.shape_inference import quant_pre_process
+
+from proteus_edge.core.bundle import STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUTS, STAGE2_OUTPUTS
 
 OPSET = 17
-STAGE1_INPUTS = ["image"]
-STAGE1_OUTPUTS = ["descriptor", "feature"]
-STAGE2_INPUTS = ["query_feature", "ref_features", "ref_positions", "azimuths"]
-STAGE2_OUTPUTS = ["position", "p_init", "weights"]
 
 
-def _export(module, args, path: Path, inputs: list[str], outputs: list[str]) -> Path:
+def _export(module, args, path: Path, inputs, outputs) -> Path:
+    inputs, outputs = list(inputs), list(outputs)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     axes = {name: {0: "N"} for name in inputs + outputs}
@@ -35,7 +35,7 @@ def _export(module, args, path: Path, inputs: list[str], outputs: list[str]) -> 
 
 def export_stage1(model, path: Path, input_size: tuple[int, int]) -> Path:
     h, w = input_size
-    return _export(model, (torch.rand(1, 3, h, w),), path, STAGE1_INPUTS, STAGE1_OUTPUTS)
+    return _export(model, (torch.rand(1, 3, h, w),), path, [STAGE1_INPUT], STAGE1_OUTPUTS)
 
 
 def stage2_example(feature_dim: int, n: int = 2):
@@ -51,7 +51,5 @@ def export_stage2(model, path: Path, feature_dim: int) -> Path:
 def prepare_for_quantization(src: Path, dst: Path) -> Path:
     """ONNX Runtime's pre-processing (symbolic shape inference + graph optimization) so the
     quantizer sees fused Conv/BN nodes with known shapes."""
-    from onnxruntime.quantization.shape_inference import quant_pre_process
-
     quant_pre_process(str(src), str(dst), skip_symbolic_shape=False)
     return Path(dst)

@@ -4,13 +4,18 @@
     output descriptor  float32 [N, D], L2-normalized
     output feature     float32 [N, F]
 
-A model that breaks it is refused with one line saying what is wrong."""
+The names are the contract's in core/bundle.py (check_model_io, the same check the edge runtime
+makes on its sessions); the shapes and the values on sample images are checked here. A model
+that breaks it is refused with one line saying what is wrong."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+import onnx
+import onnxruntime as ort
 
+from proteus_edge.core.bundle import STAGE1_INPUT, STAGE1_OUTPUTS, check_model_io
 from proteus_edge.core.errors import UserError
 from proteus_edge.core.ort_session import session_options
 
@@ -22,9 +27,6 @@ def _dims(value_info) -> list:
 
 def validate_stage1_onnx(path: Path, input_size: tuple[int, int] | None,
                          samples: np.ndarray | None = None) -> dict:
-    import onnx
-    import onnxruntime as ort
-
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path} does not exist")
@@ -33,34 +35,30 @@ def validate_stage1_onnx(path: Path, input_size: tuple[int, int] | None,
         onnx.checker.check_model(model)
     except Exception as exc:  # onnx raises several types for broken files
         raise UserError(f"{path}: not a valid ONNX model ({str(exc).splitlines()[0]})") from None
+    check_model_io(model, 1, path)   # the names; the shapes and values are checked below
     graph = model.graph
-    init_names = {i.name for i in graph.initializer}
-    inputs = [i for i in graph.input if i.name not in init_names]
-    if [i.name for i in inputs] != ["image"]:
-        raise UserError(f"{path}: inputs are {[i.name for i in inputs]}, the stage-1 contract "
-                        f"needs exactly one input named 'image' [N,3,H,W]")
-    dims = _dims(inputs[0])
+    image = next(i for i in graph.input if i.name == STAGE1_INPUT)
+    dims = _dims(image)
     if len(dims) != 4 or dims[1] != 3:
-        raise UserError(f"{path}: input 'image' has shape {dims}, the contract needs [N,3,H,W]")
+        raise UserError(f"{path}: input {STAGE1_INPUT!r} has shape {dims}, the contract needs "
+                        f"[N,3,H,W]")
     if input_size and all(isinstance(d, int) and d > 0 for d in dims[2:]) \
             and tuple(dims[2:]) != tuple(input_size):
-        raise UserError(f"{path}: input 'image' is {dims[2]}x{dims[3]}, the map crops are "
-                        f"{input_size[0]}x{input_size[1]}")
-    if inputs[0].type.tensor_type.elem_type != onnx.TensorProto.FLOAT:
-        raise UserError(f"{path}: input 'image' must be float32")
+        raise UserError(f"{path}: input {STAGE1_INPUT!r} is {dims[2]}x{dims[3]}, the map crops "
+                        f"are {input_size[0]}x{input_size[1]}")
+    if image.type.tensor_type.elem_type != onnx.TensorProto.FLOAT:
+        raise UserError(f"{path}: input {STAGE1_INPUT!r} must be float32")
     outputs = {o.name: _dims(o) for o in graph.output}
-    for name in ("descriptor", "feature"):
-        if name not in outputs:
-            raise UserError(f"{path}: no output named {name!r} (outputs: {sorted(outputs)}); "
-                            f"the contract needs 'descriptor' [N,D] and 'feature' [N,F]")
+    for name in STAGE1_OUTPUTS:
         if len(outputs[name]) != 2:
-            raise UserError(f"{path}: output {name!r} has shape {outputs[name]}, needs [N,{name[0].upper()}]")
-    info = {"inputs": {"image": dims}, "outputs": outputs}
+            raise UserError(f"{path}: output {name!r} has shape {outputs[name]}, needs "
+                            f"[N,{name[0].upper()}]")
+    info = {"inputs": {STAGE1_INPUT: dims}, "outputs": outputs}
     if samples is not None:
         sess = ort.InferenceSession(str(path), session_options(),
                                     providers=["CPUExecutionProvider"])
         try:
-            desc, feat = sess.run(["descriptor", "feature"], {"image": samples.astype(np.float32)})
+            desc, feat = sess.run(list(STAGE1_OUTPUTS), {STAGE1_INPUT: samples.astype(np.float32)})
         except Exception as exc:
             raise UserError(f"{path}: fails on {samples.shape} sample images "
                             f"({str(exc).splitlines()[0]})") from None

@@ -5,7 +5,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from proteus_edge.export.bundle import write_manifest
+from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUTS, STAGE2_OUTPUTS,
+                                      write_manifest)
+
+# the contract's names (the deploy tests check files, not models)
+CONTRACT = {"stage1": {"inputs": {STAGE1_INPUT: []}, "outputs": {n: [] for n in STAGE1_OUTPUTS}},
+            "stage2": {"inputs": {n: [] for n in STAGE2_INPUTS},
+                       "outputs": {n: [] for n in STAGE2_OUTPUTS}}}
 
 
 def make_bundle(path: Path, tag: str, payload_mb: float = 0.0) -> Path:
@@ -17,9 +23,9 @@ def make_bundle(path: Path, tag: str, payload_mb: float = 0.0) -> Path:
     (path / "calib.yaml").write_text("model: pinhole\n")
     if payload_mb:
         (path / "payload.bin").write_bytes(os.urandom(int(payload_mb * 2**20)))
-    write_manifest(path, {"contract": {}, "crop": {"hfov_deg": 120, "width": 32, "height": 32},
-                          "coord_norm": {"min": [0, 0], "scale": 1}, "decks": [],
-                          "tag": tag})
+    write_manifest(path, {"contract": CONTRACT,
+                          "crop": {"hfov_deg": 120, "width": 32, "height": 32},
+                          "coord_norm": {"min": [0, 0], "scale": 1}, "decks": [], "tag": tag})
     return path
 
 

@@ -3,7 +3,7 @@ import json
 import subprocess
 import sys
 
-from proteus_edge.export.bundle import pack_bundle, sign_bundle
+from proteus_edge.core.bundle import pack_bundle, sign_bundle
 
 
 def cli(*args):

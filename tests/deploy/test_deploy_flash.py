@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from proteus_edge.deploy.flash import FlashRolledBack, Layout, bundle_id, flash, rollback
+from proteus_edge.core.bundle import generate_keypair, load_bundle, pack_bundle, sign_bundle
 from proteus_edge.core.errors import UserError
-from proteus_edge.export.bundle import generate_keypair, pack_bundle, sign_bundle
+from proteus_edge.deploy.flash import FlashRolledBack, Layout, flash, rollback
 
 NO_HEALTH = dict(health_check=None)
 
@@ -39,9 +39,8 @@ def test_tar_and_directory_give_the_same_release(tmp_path, bundles, release_tag)
     b = bundles("t")
     tar1, tar2 = pack_bundle(b, tmp_path / "b1.tar"), pack_bundle(b, tmp_path / "b2.tar")
     assert tar1.read_bytes() == tar2.read_bytes()          # reproducible packing
-    assert bundle_id(tar1) == bundle_id(b)
     report = flash(tar1, tmp_path / "robot", **NO_HEALTH)
-    assert release_tag(tmp_path / "robot") == "t" and report["release"] == bundle_id(b)
+    assert release_tag(tmp_path / "robot") == "t" and report["release"] == load_bundle(b).id
 
 
 def test_tampered_file_is_refused_before_switching(tmp_path, bundles, release_tag):

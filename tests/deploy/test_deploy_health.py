@@ -14,7 +14,7 @@ from edge_testkit import build_bundle, crop_for_map, pano_image, truth_xy  # noq
 from proteus_edge.deploy.flash import (FlashRolledBack, Layout, default_health_check,  # noqa: E402
                                        flash)
 from proteus_edge.deploy.selftest import selftest  # noqa: E402
-from proteus_edge.export.bundle import write_manifest  # noqa: E402
+from proteus_edge.core.bundle import write_manifest  # noqa: E402
 
 N = 8
 

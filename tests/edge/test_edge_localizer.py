@@ -173,11 +173,32 @@ def test_bundles_are_refused_with_one_line(bundle_dir, tmp_path):
     cases.append((b, "unknown bundle format version 7"))
     b = _copy(bundle_dir, tmp_path / "contract")
     _rewrite_manifest(b, lambda m: m["contract"]["stage2"]["inputs"].pop("azimuths"))
-    cases.append((b, "stage-2 contract inputs"))
+    cases.append((b, r"contract.stage2: inputs are .*, the stage-2 contract needs"))
     for path, message in cases:
         with pytest.raises(UserError, match=message) as err:
             Localizer(load_bundle(path, contract=True))
         assert "\n" not in str(err.value)
+
+
+def test_a_graph_whose_names_break_the_contract_is_refused(bundle_dir, tmp_path):
+    """The manifest may promise the contract; the session's own names are checked too."""
+    import onnx
+
+    from proteus_edge.core.bundle import write_manifest
+
+    b = _copy(bundle_dir, tmp_path / "names")
+    model = onnx.load(str(b / "stage1.onnx"))
+    for node in model.graph.node:
+        node.output[:] = ["desc" if o == "descriptor" else o for o in node.output]
+    model.graph.output[0].name = "desc"
+    onnx.save(model, str(b / "stage1.onnx"))
+    manifest = json.loads((b / "manifest.json").read_text())
+    manifest.pop("files")
+    write_manifest(b, manifest)
+    with pytest.raises(UserError, match=r"stage1.onnx: no output named 'descriptor' \(outputs: "
+                                        r"\['desc', 'feature'\]\)") as err:
+        Localizer(load_bundle(b, contract=True))
+    assert "\n" not in str(err.value)
 
 
 def test_a_graph_that_does_not_match_the_manifest_crop_is_refused(bundle_dir, tmp_path):

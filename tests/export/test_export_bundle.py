@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from proteus_edge.core.errors import UserError
-from proteus_edge.export.bundle import pack_bundle
+from proteus_edge.core.bundle import load_bundle, opened_bundle, pack_bundle
 from proteus_edge.export.main import export
 
 
@@ -28,6 +28,10 @@ def test_export_is_reproducible(tiny_xhz, tiny_models, tmp_path):
         tars.append(pack_bundle(out, tmp_path / f"run{k}" / "bundle.tar").read_bytes())
     assert hashes[0] == hashes[1]
     assert tars[0] == tars[1]
+    # What export writes passes the manifest schema and the contract, as a folder and packed.
+    bundle = load_bundle(tmp_path / "run0" / "bundle", contract=True)
+    with opened_bundle(tmp_path / "run0" / "bundle.tar", contract=True) as packed:
+        assert packed.id == bundle.id
     # The manifest carries the survey's deck exits for the edge tracker. The fixture's scenes
     # are recorded apart (every clock starts at 0), so there are none, and the rule stays off.
     from proteus_edge.model.data import crop_table, load_survey

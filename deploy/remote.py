@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
-from proteus_edge.deploy.flash import bundle_id
+from proteus_edge.core.bundle import MANIFEST, bundle_id, sha256_file
 from proteus_edge.core.errors import UserError
 
 HOST_FORMS = "[user@]robot[:port] or [user@][ipv6]:port"
@@ -89,6 +89,16 @@ def parse_host(text: str) -> SshHost:
     return SshHost(user or None, host, 22 if port is None else int(port))
 
 
+def upload_name(bundle: Path) -> str:
+    """A name for the uploaded copy from its content, so a retried upload resumes into the same
+    place; the robot's flash verifies the copy and names the release from its manifest."""
+    if bundle.is_dir():
+        if not (bundle / MANIFEST).is_file():
+            raise UserError(f"{bundle} has no {MANIFEST}: not a proteus-edge bundle")
+        return bundle_id((bundle / MANIFEST).read_bytes())
+    return sha256_file(bundle)[:16]
+
+
 class Remote:
     def __init__(self, host: str, ssh_options: list[str] | None = None):
         self.host = parse_host(host)
@@ -146,7 +156,7 @@ def flash_remote(bundle: Path, host: str, root: str = "/", key: Path | None = No
         bundle = Path(bundle)
         if not bundle.exists():
             raise UserError(f"bundle {bundle} does not exist")
-        rid = bundle_id(bundle)
+        rid = upload_name(bundle)
         incoming = f"{base}/.incoming/{rid}" + ("" if bundle.is_dir() else ".tar")
         remote.run(["mkdir", "-p", f"{base}/.incoming" + (f"/{rid}" if bundle.is_dir() else "")])
         remote.copy(bundle, incoming)

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from proteus_edge.deploy.flash import Layout
-from proteus_edge.export.bundle import generate_keypair, pack_bundle, sign_bundle
+from proteus_edge.core.bundle import generate_keypair, pack_bundle, sign_bundle
 from proteus_edge.deploy.remote import SshHost, flash_remote, parse_host
 from proteus_edge.core.errors import UserError
 

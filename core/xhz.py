@@ -11,6 +11,8 @@ chronological per scene: first 2/3 train, next 1/6 val, last 1/6 test.
 from __future__ import annotations
 
 import csv
+import io
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -163,20 +165,54 @@ def _col(header: list[str], name: str, path: Path) -> int:
                     f"(accepted names: {', '.join(COLUMNS[name])}; found: {', '.join(header)})")
 
 
+# A labels.csv field longer than this is not a label (csv's own limit is 128 KiB).
+MAX_FIELD_CHARS = 4096
+
+
+def _plain_file_name(name: str) -> bool:
+    """A bare file name inside the scene folder: no folder part, no '..', nothing absolute."""
+    return (name not in (".", "..") and "/" not in name and "\\" not in name
+            and "\0" not in name and not name.startswith("~"))
+
+
+def _decode_lines(path: Path) -> str:
+    raw = path.read_bytes()
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise UserError(f"{path}:{line}: not UTF-8 text (byte 0x{raw[exc.start]:02x})") from None
+
+
+def _finite(text: str, what: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{what} must be a finite number, got {text.strip()!r}")
+    return value
+
+
 def read_labels(path: Path, scene_id: str, deck: str) -> list[Frame]:
     """Parse one labels.csv; every malformed line is an error naming file and line."""
     if not path.is_file():
         raise UserError(f"{path} is missing")
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
+    reader = csv.reader(io.StringIO(_decode_lines(path), newline=""))
+    rows = []
+    try:
+        for row in reader:
+            if any(len(c) > MAX_FIELD_CHARS for c in row):
+                raise UserError(f"{path}:{reader.line_num}: a field is longer than "
+                                f"{MAX_FIELD_CHARS} characters (not a label)")
+            rows.append((reader.line_num, row))
+    except csv.Error as exc:
+        raise UserError(f"{path}:{reader.line_num}: {exc}") from None
     if not rows:
         raise UserError(f"{path}:1: file is empty (expected a header line)")
-    header = rows[0]
+    header = rows[0][1]
     idx = {name: _col(header, name, path) for name in COLUMNS}
     extra_cols = [i for i in range(len(header)) if i not in idx.values()]
     frames: list[Frame] = []
     seen: dict[int, int] = {}
-    for lineno, row in enumerate(rows[1:], start=2):
+    for lineno, row in rows[1:]:
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != len(header):
@@ -184,8 +220,8 @@ def read_labels(path: Path, scene_id: str, deck: str) -> list[Frame]:
                             f"(truncated or malformed line)")
         try:
             frame = int(row[idx["frame"]])
-            x, y = float(row[idx["x"]]), float(row[idx["y"]])
-            ts = int(float(row[idx["timestamp_ms"]]))
+            x, y = _finite(row[idx["x"]], "x"), _finite(row[idx["y"]], "y")
+            ts = int(_finite(row[idx["timestamp_ms"]], "timestamp_ms"))
         except ValueError as exc:
             raise UserError(f"{path}:{lineno}: {exc}") from None
         if frame in seen:
@@ -195,6 +231,9 @@ def read_labels(path: Path, scene_id: str, deck: str) -> list[Frame]:
         image = row[idx["image"]].strip()
         if not image:
             raise UserError(f"{path}:{lineno}: empty image name")
+        if not _plain_file_name(image):
+            raise UserError(f"{path}:{lineno}: image name {image!r} must be a plain file name "
+                            f"inside the scene's pano/ or yaw_*/ folders")
         extra = {header[i]: row[i] for i in extra_cols}
         frames.append(Frame(scene_id, frame, image, x, y, ts, deck, "", extra))
     if not frames:

@@ -58,10 +58,23 @@ def test_roundtrip_splits_and_protocol(tmp_path):
     (lambda t: t + "008_000003.jpg,3,0.1,25.0,5,90\n", "duplicated frame id 3"),
     (lambda t: t.replace("0.2500,25.0000", "abc,25.0000"), ":3: could not convert"),
     (lambda t: "", "file is empty"),
+    # hostile or broken files: still one line naming file and line
+    (lambda t: t.replace("008_000002.jpg", "../../etc/passwd"), ":4: image name '../../etc/passwd'"),
+    (lambda t: t.replace("008_000002.jpg", "/etc/passwd"), ":4: image name '/etc/passwd'"),
+    (lambda t: t.replace("0.2500,25.0000", "nan,25.0000"), ":3: x must be a finite number"),
+    (lambda t: t.replace(",1400,", ",inf,"), ":4: timestamp_ms must be a finite number"),
+    (lambda t: t.replace("0.2500,25.0000", "0.25," + "9" * 400 + ",25.0"), ":3: expected 6 fields"),
+    (lambda t: t.replace("008_000002.jpg", "x" * 10_000), ":4: a field is longer than"),
+    (lambda t: t.replace("008_000002.jpg", "x" * 200_000), ":4: field larger than field limit"),
+    (lambda t: t.encode().replace(b"008_000005", b"008_\xff00005"), ":7: not UTF-8 text"),
 ])
 def test_bad_labels_name_file_and_line(tmp_path, mangle, message):
     labels = _write_scene(tmp_path, "008", 12, y0=25.0)
-    labels.write_text(mangle(labels.read_text()))
+    mangled = mangle(labels.read_text())
+    if isinstance(mangled, bytes):
+        labels.write_bytes(mangled)
+    else:
+        labels.write_text(mangled)
     with pytest.raises(UserError, match=message) as err:
         XHZDataset.load(tmp_path)
     assert "labels.csv" in str(err.value)

@@ -16,7 +16,7 @@ loop is scored on the test split and, as `closed-loop-val`, on the val split (wh
 are chosen), each also split into the frames the survey mapped and the others
 (`stage2_on_map`, `stage2_off_map`: the eval's `coverage`; a third of the demo's val frames lie
 off the map and carry most of its error, against 16 of 208 test frames). The column closed/xhz is the closed-loop over xhz ratio of
-stage 2 (#3's target: at most 1.25). xhz hands stage 2 the raw top-1, the closed loop the
+stage 2 (the models' target: at most 1.25). xhz hands stage 2 the raw top-1, the closed loop the
 tracker's choice (its reference gate), so the last column sets the closed loop beside the same
 walk with the true positions as the tracker's history (`closed-loop-true-history`): how much
 stage 2 loses to its own history, like for like. The JSON summary gives mean, median, min and

@@ -50,7 +50,7 @@ def load_public_key(path: Path):
     return key
 
 
-# The model IO contract the edge runtime speaks (DESIGN.md, "Stage-1 model", "Stage-2 regressor").
+# The model IO contract the edge runtime speaks (docs/design.md, "Model IO").
 STAGE1_INPUT = "image"                              # float32 [N,3,H,W] RGB 0..1
 STAGE1_OUTPUTS = ("descriptor", "feature")          # [N,D] L2-normalized, [N,F]
 STAGE2_INPUTS = ("query_feature", "ref_features", "ref_positions", "azimuths")

@@ -20,7 +20,7 @@ honest, with rules a robotics engineer can read and tune (numpy only; the edge r
   look-alike is clearly better) instead of throwing it onto the other deck.
 - reference: the best top-K reference on the held deck. (`rerank`, off by default: among those
   within `sim_slack` of the best, the one nearest the track's constant-velocity prediction.)
-  The reference gate (`ref_gate_m`, on by default since session 17): when the best one lies
+  The reference gate (`ref_gate_m`, on by default): when the best one lies
   farther than `ref_gate_m` from the prediction, the best-ranked agreeing reference within
   `ref_gate_m` of it is taken instead, for at most `ref_gate_frames` frames in a row; then the
   ranking stands (`ref_gate_hold`: until the best agrees with the prediction again), so a
@@ -51,42 +51,31 @@ import numpy as np
 
 @dataclass
 class TrackerConfig:
-    # Consecutive frames voting for another deck before it flips. Measured on the demo vessel
-    # with front-and-back retrieval (proteus_edge.core.views; `proteus-edge eval`, closed-loop
-    # stage-2 mean): 3 / 4 / 5 / 6 / 8 frames give separate-run 9.64 / 2.49 / 2.58 / 2.68 /
-    # 2.87 m (one inspection run flips to a look-alike deck at 3 and the deck-exit rule then
-    # holds it there); the survey's val and test splits are the same at all of them. With the
-    # single crop 3 had been best (5: separate-run 20.4 -> 20.3 m, 15.4 -> 20.7 m on an
-    # earlier vessel). 4 frames are 0.8 s at 5 Hz before a real deck change shows.
+    # Consecutive frames voting for another deck before it flips: at 3 an inspection run flips
+    # to a look-alike deck, more frames only delay a real change (4 frames are 0.8 s at 5 Hz).
+    # Measured in docs/experiments.md ("The tracker's deck rules").
     deck_switch_frames: int = 4
     gate_m: float = 5.0             # a reference this far from the prediction disagrees
     sim_slack: float = 0.05         # similarity below the best that re-ranking may still pick
     reset_frames: int = 5           # disagreeing frames in a row before the track restarts
-    # Off by default, measured on the demo vessel (closed-loop / separate-run stage-2 mean):
-    # re-ranking by the track feeds stage 2 a reference that confirms its own history, and
-    # holding the deck on look-alikes also holds a track that started on the wrong deck.
+    # Off by default (docs/experiments.md): re-ranking by the track feeds stage 2 a reference
+    # that confirms its own history, and holding the deck on look-alikes also holds a track
+    # that started on the wrong deck.
     rerank: bool = False            # pick the agreeing reference nearest the prediction
     hold_deck: bool = False         # a look-alike whose list holds the track's place: no vote
     place_radius_m: float = 3.0     # references closer than this to the top-1 are "the same place"
     margin_full: float = 0.05       # similarity margin at which the confidence saturates
     min_similarity: float = 0.2     # chosen reference's cosine below this: lost
     lost_confidence: float = 0.05   # retrieval confidence below this: lost (strongly contradicted)
-    # The deck-exit rule (needs the exits). Measured on the demo vessel, closed-loop stage-2
-    # mean, survey test / separate-run: none 2.20 / 20.4 m; the held deck's best reference
-    # alone (with_held_deck) 2.20 / 18.5 m; both, 2 m/s, no reachability test 1.53 / 15.1 m;
-    # with it 1.53 / 14.1 m; at 1.5 m/s 1.53 / 10.6 m (1.25 m/s the same). The walkers of this
-    # vessel go 0.8-1.0 m/s (median), 1.5 m/s at most over a frame on the survey.
+    # The deck-exit rule (needs the exits). 1.5 m/s bounds a walker's sustained speed on the
+    # survey; each part of the rule measured in docs/experiments.md ("The tracker's deck rules").
     exit_radius_m: float = 3.0      # a deck change is possible this close to an exit
     established_frames: int = 5     # confirmed estimates on a deck before the rule holds it
     max_speed_mps: float = 1.5      # sustained walking speed bound, for reachability
     frame_period_s: float = 0.2     # time per frame when the caller gives none (5 Hz)
-    # The deck-doubt rule. Demo vessel, `proteus-edge eval`'s closed-loop walks with the rule on
-    # and off (a scratch comparison; the reports' `status_ok` gives the "on" side): on the
-    # inspection runs it marks 13 of the 14 frames on a wrong deck (50 m off, stated
-    # confidence 0.76 without it) and half the stage-2 frames, 31 % of those within 0.5 m
-    # against 74 % of the rest; the frames sent as "ok" go from 133 (mean error 4.72 m) to 98
-    # (0.23 m). On the survey's test split it marks 9 % of the stage-2 frames, 39 % within
-    # 0.5 m against 66 %.
+    # The deck-doubt rule: by a stairwell, which looks the same on every deck, an estimate can be
+    # self-consistent on the wrong deck; the rule keeps such frames from going out as "ok"
+    # (measured in docs/experiments.md, "The tracker's deck rules").
     doubt_frames: int = 4           # recent top-1 votes that must all name the decided deck
     doubt_confidence: float = 0.5   # the confidence cap while the deck is in doubt
     # The reference gate (0: off). The top-K references are near ties (top-1 to top-5 cosine
@@ -96,18 +85,9 @@ class TrackerConfig:
     # agreeing one within `ref_gate_m` of it is taken for at most `ref_gate_frames` frames;
     # then the ranking stands, and with `ref_gate_hold` the gate stays shut until the best
     # reference agrees with the prediction again, so a retrieval that keeps contradicting the
-    # track wins every frame (a track that is off, or off the map, is not held there).
-    # Measured on the demo vessel (`bench/stage2_seeds.py --seeds 6` on session 16's demo stage
-    # 1; closed-loop stage-2 mean, survey test / val, and the inspection runs): off 0.529 /
-    # 0.629 / 2.457 m, closed loop 1.42x the paper protocol's; 0.5 m, 1 frame, hold 0.392 /
-    # 0.632 / 2.449 m, 1.04x (test lower on 6 of 6 seeds, val on 2; stage 2 trained on walks
-    # with the gate too; session 16's models walked with it: 0.409 / 0.631 / 2.444 m). Those
-    # models with other gates: 1 m, 1 frame, hold 0.399 / 0.635 / 2.432 m; 1 m, 2 frames, no
-    # hold (the gate before session 17) 0.402 / 0.652 m, where the tracker's reference walked
-    # alone (0.386 m) beats stage 2 on 4 seeds of 6; 1 m, 1 frame, no hold 0.431 / 0.630 m:
-    # the second frame is what costs val, the hold keeps the test gain. Val, where defaults are
-    # chosen, is even (+0.003 m; on its mapped frames 0.238 -> 0.239 m, off them 1.285 ->
-    # 1.274 m); the inspection runs, walks of their own, gain a little (lower on 5 seeds of 6).
+    # track wins every frame (a track that is off, or off the map, is not held there). One
+    # frame, not two: where the track is the one that is off, two frames of fighting a right
+    # retrieval cost val; the variants measured in docs/experiments.md ("The reference gate").
     ref_gate_m: float = 0.5         # best reference this far from the prediction: look for another
     ref_gate_frames: int = 1        # frames in a row the gate may overrule the ranking
     ref_gate_hold: bool = True      # after it, no gate until the best agrees with the track

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-# Front and back: measured in bench/stage2_seeds.py (see the README's figures).
+# Front and back: the view behind tells repeating corridor modules apart (measured in
+# docs/experiments.md, "Retrieval: which views of a panorama?").
 DEFAULT_OFFSETS = (0, 180)
 SINGLE = (0,)
 

@@ -5,9 +5,10 @@ ones: per-channel vs per-tensor weights, the calibration method, `reduce_range` 
 the default: see `QuantSettings.reduce_range`) and the nodes kept in float are all options;
 bench/quant_ablation.py measures what each costs.
 
-Calibration is run here rather than inside `quantize_static`, for two reasons measured on the
-demo vessel: ORT's histogram calibrators (entropy, percentile) keep every activation of every
-calibration image in memory before histogramming (256 crops at 320x320 were OOM-killed), and
+Calibration is run here rather than inside `quantize_static`, for two reasons (see
+docs/experiments.md, "int8"): ORT's histogram calibrators (entropy, percentile) keep every
+activation of every calibration image in memory before histogramming (256 crops at 320x320 were
+OOM-killed), and
 `quantize_static` gives the entropy calibrator 128 bins for 128 quantized bins, so its KL
 search has one candidate and it degenerates to a symmetric min-max. Here the histograms are
 merged one batch at a time (memory of one batch) with `calib_bins` bins, and the ranges go to
@@ -28,42 +29,25 @@ FORMATS = ("qdq", "qoperator")
 
 @dataclass(frozen=True)
 class QuantSettings:
-    # Percentile 99.99 with the int8 stem (float_first_convs=0, fold_input): on the demo
-    # vessel's fresh `make demo` export R@1 56.8 -> 59.2, stage-2 mean -2.4 %, 2.00-2.20x at
-    # 1 thread (bench/stage1_precision.py, 3 runs). Measured by bench/quant_ablation.py on an
-    # earlier demo vessel (models-demo-7, 208 queries, 256 calibration
-    # crops drawn four ways, --calib-seed 0/1/2/3; 1 thread pinned to core 1 while the other
-    # core trained; fp32 17.3-18.3 ms): 8.5-9.2 ms, 2.02/2.01/2.01/2.03x, R@1 61.3/60.4/60.5/
-    # 61.3 vs fp32 60.0, stage-2 mean +4.9/+3.5/+3.6/+1.1 %. Thin margin: seed 0 (the crops
-    # export uses) is 0.1 below export's 5 % tolerance, and 512 crops (seed 0) gave +5.5 %
-    # (R@1 59.9), so more calibration images do not help. Same subsets, minmax: 2.01-2.04x,
-    # R@1 59.3-60.5, stage-2 +6.6/+6.7/+3.3/+3.0 % (+5.9 % with 512); the float stem (minmax,
-    # seeds 0-2) 1.76-1.90x, stage-2 +2.9/+1.0/-0.5 %: the fallback (--float-first-convs 1
-    # --quant-method minmax) when the stage-2 check fails. Percentile 99.999 (seed 0): R@1
-    # 57.1, stage-2 +11.1 %; entropy (512/2048 bins) R@1 53.1/46.3, stage-2 +16/+18 %: their
-    # clipping hurts the max-pooled stage-2 feature. Stage 2 itself is calibrated with minmax
-    # whatever this says (export/main.py).
+    # Percentile 99.99 with the int8 stem (float_first_convs=0, fold_input): about 2x fp32 at
+    # one thread within export's tolerances; minmax loses more of stage 2, and stricter clipping
+    # (percentile 99.999, entropy) hurts the max-pooled stage-2 feature. The float stem (minmax)
+    # is the fallback when the stage-2 check fails (bench/quant_ablation.py; docs/experiments.md,
+    # "int8"). Stage 2 itself is calibrated with minmax whatever this says (export/main.py).
     method: str = "percentile"
     per_channel: bool = True
     # 7-bit weights: on x86 CPUs without VNNI ONNX Runtime's fast int8 kernel saturates on
     # 8-bit ones (core/ort_session.py), so an 8-bit bundle computes other numbers on an
     # AVX2-only robot than where export validated it, or runs ORT's exact kernels there, which
-    # are slower. 7-bit weights cannot saturate: the same numbers everywhere at full speed.
-    # The figures above were measured on a VNNI machine with 8-bit weights. On an AVX2-only
-    # AMD EPYC, demo vessel, stage 1 of a fresh `make demo` (export --json; /tmp probe of 48
-    # crops): 8-bit R@1 81.4 vs fp32 76.8, mean descriptor cosine to fp32 0.994 (0.999 with the
-    # exact kernels, 27.8 ms instead of 22.9), stage-2 feature error 47 % (16 % exact); 7-bit
-    # R@1 79.9, mean cosine 0.998 with either kernel (identical outputs), feature error 25 %,
-    # 23.0 ms, stage 2 int8 -0.03 %.
+    # are slower. 7-bit weights cannot saturate: the same numbers everywhere at full speed
+    # (measured on an AVX2-only CPU in docs/experiments.md, "int8").
     reduce_range: bool = True
     exclude: tuple[str, ...] = ()          # node names (or name prefixes) kept in float
     exclude_op_types: tuple[str, ...] = ()  # e.g. ("Sigmoid",)
     only_prefixes: tuple[str, ...] = ()     # quantize only nodes whose name starts so
-    # The first N Conv nodes kept in float; 0 (the stem in int8, with fold_input) by default,
-    # see `method` for the figures. Earlier single runs (minmax): float stem 1.84x, stage-2
-    # +2.9 %; int8 stem without the fold 1.76x (ORT's im2col path for 3 input channels); stem,
-    # first depthwise and first pointwise in float (3): R@1 -2.5, stage-2 +6.1 % in a full
-    # export. The float stem (1) is the fallback when the stage-2 tolerance is tight.
+    # The first N Conv nodes kept in float; 0 (the stem in int8, with fold_input) by default.
+    # The float stem (1) is the fallback when the stage-2 tolerance is tight; three float convs
+    # lost accuracy in a full export (docs/experiments.md, "int8").
     float_first_convs: int = 0
     # Everything after the last Conv (GeM pooling, the stage-2 feature's max/mean, the L2
     # normalization) stays float: those tensors are small, so int8 saves no time there

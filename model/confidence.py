@@ -11,9 +11,8 @@ shows its reliability curve on the test queries (ECE = expected calibration erro
 A models folder that retrieves with several panorama views (proteus_edge.core.views) gets a second
 model under "single_view", fitted on the same val walk retrieved with the boresight crop alone:
 a perspective camera and `--single-view` retrieve that way, and their similarities and error
-rates are not the views'. Measured on the demo vessel (test split, closed loop): the views'
-model applied to single-crop retrieval states 0.85 where 0.36 of the estimates are within
-0.5 m (ECE 0.49); a model of its own gives ECE 0.18.
+rates are not the views' (the views' model overstates single-crop retrieval badly; measured in
+docs/experiments.md, "Confidence and status").
 """
 from __future__ import annotations
 
@@ -25,10 +24,8 @@ import numpy as np
 FEATURES = ("sim_top1", "margin", "log_r1_hist_dist", "log_est_pinit_dist", "w_max")
 THRESHOLD_M = 0.5
 # Ridge strength on the standardized cues. The val walk is small (~190 estimates on the demo
-# vessel) and its success rate is not the test's (0.72 vs 0.64), so the fit is pulled toward
-# the mean. Demo vessel, scratch fits on the eval's val walk, ECE on test / separate-run:
-# views 0.22 / 0.17 at 0.01, 0.17 / 0.17 at 10; single crop 0.18 / 0.18 at 0.01, 0.18 / 0.14
-# at 10.
+# vessel) and its success rate is not the test's, so the fit is pulled toward the mean
+# (docs/experiments.md, "Confidence and status").
 L2 = 10.0
 MIN_FIT_ESTIMATES = 10      # fewer stage-2 estimates on the val walk: no confidence model
 

@@ -9,7 +9,7 @@ Tuple roles (matching inference, where r1 is retrieved and r2, r3 are the two pr
       "retrieval"  drawn from the real stage-1 top-K of the query crop over the survey's train
                    crops (the query crop itself excluded), wrong ones included (beyond paper)
       "mixed"      either, 50/50 per sample
-      "tracker"    the best of the stage-1 top-K on the query's deck (what edge.tracker hands
+      "tracker"    the best of the stage-1 top-K on the query's deck (what core.tracker hands
                    stage 2 on the device), a uniform top-K pick (wrong ones) with
                    probability `r1_random` (beyond paper)
 History noise (beyond paper, `history_noise` metres): p_r2, p_r3 moved by a common Gaussian offset
@@ -40,13 +40,12 @@ STAGE2_DEFAULTS = {
     "epochs": 12, "batch": 16, "lr": 3e-4, "weight_decay": 1e-4, "warmup_frac": 0.1,
     "min_lr": 1e-7, "dim": 768, "heads": 8, "tau": 10.0, "ablate": None,
     "lambda_abs": 1.0, "lambda_geo": 0.2, "lambda_cons": 0.3, "rho": 0.1,
-    # history noise (metres, beyond paper): on an earlier demo vessel, normalized lengths, no
-    # rollout, 3 epochs, closed-loop stage-2 mean 1.84 / 1.38 / 1.18 m at 0 / 1 / 2 m
-    # (true-history xhz 0.37 / 0.55 / 0.77 m); with metre lengths 1 / 2 / 3 m gave closed loop
-    # 1.37 / 1.20 / 1.19 m, xhz 0.46 / 0.62 / 0.77 m (3 seeds)
+    # history noise (metres, beyond paper): on the device the history is its own estimates;
+    # the noise trades some of the true-history protocol for a closed loop that does not drift
+    # (docs/experiments.md, "Closed loop")
     "r1_source": "retrieval", "topk": 5, "r1_random": 0.2, "history_noise": 2.0, "seed": 0,
     # the per-frame jitter of that noise, as a share of its scale (0: the offset alone, so the
-    # history's own step stays exact; see "history" below for the measurements)
+    # history's own step stays exact; measured in docs/experiments.md)
     "history_jitter": 0.0,
     # the best epoch by the val split walked as on the device ("closed-loop") or with the
     # paper's true history ("true-history")
@@ -54,16 +53,8 @@ STAGE2_DEFAULTS = {
     # history errors: "noise" (the synthetic offsets above) or "rollout": from epoch 2 on, a
     # `rollout_share` of tuples get the errors the model itself made walking the train split in
     # closed loop the epoch before (DAgger-style; beyond paper), the rest the synthetic noise.
-    # "rollout" is the default since lengths enter in metres (bench/stage2_seeds.py, demo
-    # vessel, 3 epochs, 3 seeds, test split): closed loop 1.15 m [1.12, 1.19] vs noise only
-    # 1.20 m [1.19, 1.22], xhz 0.57 vs 0.62 m; val closed loop 0.89 / 0.90 vs 0.93 / 0.99 m
-    # (seeds 0, 1); +7 s of training. With normalized lengths it did not help (1.45 vs 1.32 m).
-    # r1_source "tracker" (1.17 m with rollout) and rollout_share 1.0 (1.21 m) were no better.
-    # Session 16, 6 seeds on its demo stage 1 (bench/stage2_seeds.py, xhz / closed loop test /
-    # val): jitter 0.25 and share 0.5 (the old default) 0.383 / 0.546 / 0.663 m; jitter 0 and
-    # share 0.8 (the default) 0.373 / 0.529 / 0.629 m, test lower on 5 seeds, val on 6; share
-    # 1.0 (jitter 0.05) 0.273 / 0.500 / 0.585 m, but the last quarter of the test walk up to
-    # 1.62x the first (#3 asks for at most 1.5x; 0.48-0.62x at the default).
+    # Share 0.8 lowers val and test over the noise alone; at 1.0 the synthetic noise is gone
+    # after the first epoch and the walk drifts (docs/experiments.md, "Closed loop").
     "history": "rollout", "rollout_share": 0.8,
     # CPU default: an epoch is a random subset of this many tuples (bounded time on 2 cores);
     # None = every tuple every epoch, as the paper.
@@ -72,24 +63,22 @@ STAGE2_DEFAULTS = {
     # evaluated with, and the edge retrieves with
     "view_offsets": DEFAULT_OFFSETS,
     # "metres": stage2.Stage2Model's unit_m = coord_norm scale / 2 (lengths enter and leave the
-    # network in metres); "normalized": the plain network. bench/stage2_seeds.py, demo vessel,
-    # 3 epochs, 3 seeds, test split: xhz 0.62 vs 0.87 m, closed loop 1.20 vs 1.27 m.
+    # network in metres, so a 0.25 m step is not 0.003 units); "normalized": the plain network
+    # (docs/experiments.md, "Lengths in metres").
     "lengths_in": "metres",
     # azimuths into psi_yaw: "degrees" (the paper's, /180) or "sincos" (stage2.Stage2Model: 359
     # and 1 degrees are neighbours, for a camera whose heading sweeps through north). Not the
-    # default: bench/stage2_seeds.py, demo vessel, 3 epochs, 6 seeds, test split, degrees vs
-    # sincos: xhz 0.432 vs 0.439 m, closed loop 0.614 vs 0.630 m, val closed loop 0.662 vs
-    # 0.669 m. (On the survey the crops' yaws are six fixed values, which both encode apart.)
+    # default: no better than degrees over 6 seeds (docs/experiments.md, "How should the
+    # azimuths enter?").
     "yaw_encoding": "degrees",
     # positions into psi_pair and psi_reg: "world" (the paper's ship coordinates) or "local"
-    # (stage2.Stage2Model: coordinates in the local frame delta_local is read in). Default:
-    # bench/stage2_seeds.py, demo vessel, 3 epochs, 6 seeds, world vs local: xhz 0.406 vs
-    # 0.385 m, closed loop 0.609 vs 0.546 m, val closed loop 0.685 vs 0.669 m (6 of 6 lower).
+    # (stage2.Stage2Model: coordinates in the local frame delta_local is read in), so "one
+    # more step" is a linear map (docs/experiments.md, "In which frame ...").
     "geo_frame": "local",
     # look-alike r1 (beyond paper, off by default): a share of the retrieval r1s is replaced by
     # the most similar train crop on the query's deck `lookalike_m` metres away, as stage 1's
     # wrong top-1s are at test time (0.5-12 m along the deck); in training r1 is nearly always
-    # right (the query's own walk is in the database). Measured in model/README.md.
+    # right (the query's own walk is in the database). Measured in docs/experiments.md.
     "r1_lookalike": 0.0, "lookalike_m": [1.0, 12.0],
 }
 LOOKALIKE_SEARCH = 60      # a look-alike r1 is sought among a query's best this many crops

@@ -25,25 +25,19 @@ from proteus_edge.core.errors import UserError
 from proteus_edge.core.report import write_json
 
 PRESETS = {
-    # The sample vessel of the README.
-    # Stage 2 for 3 epochs. The default 12 take ~185 s against ~40 s for 3 (the demo vessel's
-    # features cached) and, over 3 seeds, fit the paper's true-history protocol better (0.43 vs
-    # 0.53 m) but the closed loop little (val 0.646 vs 0.663 m, the best of 12 epochs against
-    # the best of 3 on the same val frames; on seed 0 it is worse, model/README.md). The
-    # demo's budget is 30 min for everything (22 min with 3).
-    # int8 at the export defaults (int8 stem, percentile calibration) on this vessel: R@1
-    # +2.4 points, stage-2 mean error -2.4 % over the decks, inside the default tolerances.
+    # The sample vessel of the README. Stage 2 for 3 epochs: the default 12 take several times
+    # longer and fit the paper's true-history protocol better, not the closed loop; int8 at
+    # the export defaults stays inside their tolerances here (docs/experiments.md).
     "demo": {"seed": 7, "sim": [], "train": ["--epochs", "3"], "export": [],
              "run_speed": "1"},
     # A few minutes end to end, for the slow end-to-end test.
     "tiny": {"seed": 0, "sim": [],
              "train": ["--input-size", "128", "--s1-epochs", "1", "--s1-anchors", "200",
                        "--epochs", "4"],
-             # About 35 test queries: one query is ~3 points of R@1, so the default 1-point
-             # int8 tolerance is below what this vessel can measure. One query whose int8 top-1
-             # flips to a look-alike 50 m away moves the stage-2 mean over the decks by +17 %
-             # (the earlier history default) to +27 % (session 16's, whose own closed-loop
-             # errors on this vessel average 26 m, so it leans on the reference): hence 50 %.
+             # About 35 test queries: one query is ~3 points of R@1, and one int8 top-1 that
+             # flips to a look-alike 50 m away moves the stage-2 mean by tens of percent, so
+             # the default tolerances are below what this vessel can measure
+             # (docs/experiments.md, "int8").
              "export": ["--calib-images", "64", "--tol-r1", "10", "--tol-stage2", "50"],
              "run_speed": "4"},
 }
@@ -58,6 +52,9 @@ def register(sub) -> None:
     p.add_argument("--cache", type=Path, default=Path(".cache"),
                    help="where the vessel and the trained models are kept between runs")
     p.add_argument("--json", help="write the demo report (also demo-out/report.json) to PATH")
+    p.add_argument("--readme", type=Path, metavar="PATH",
+                   help="also rewrite the demo-figures block of this markdown file (README.md) "
+                        "from the run's report (for maintainers; off by default)")
     p.set_defaults(func=run_demo)
 
 
@@ -127,9 +124,13 @@ def code_fingerprint(folders) -> str:
 
 
 def run_demo(args) -> int:
-    from proteus_edge.demo_report import write_report
+    from proteus_edge.demo_report import replace_block, update_readme, write_report
     from proteus_edge.core.nullmodem import NullModem
 
+    if args.readme is not None:   # a file without the block fails now, not after the run
+        if not args.readme.is_file():
+            raise UserError(f"--readme {args.readme} does not exist")
+        replace_block(args.readme.read_text(), "", str(args.readme))
     t0 = time.monotonic()
     preset = PRESETS[args.preset]
     out, cache = args.out, args.cache
@@ -194,5 +195,7 @@ def run_demo(args) -> int:
     report = write_report(out, vessel, steps.times, steps.skipped,
                           wall_s=time.monotonic() - t0)
     write_json(args.json, report)
+    if args.readme is not None:
+        update_readme(args.readme, report)
     print(f"demo finished in {time.monotonic() - t0:.0f} s: {out / 'report.md'}")
     return 0

@@ -1,16 +1,28 @@
 """The demo's report: report.md (paper-style tables, closed loop, latency, serial), report.json
 and one floor-plan PNG per deck with ground truth, stage-1 and stage-2 estimates and the
-corrections drawn as in the paper's figures."""
+corrections drawn as in the paper's figures; and the README's figures block, generated from a
+report.json:
+
+    python -m proteus_edge.demo_report --readme README.md [--report demo-out/report.json]
+"""
 from __future__ import annotations
 
+import argparse
+import datetime
 import json
 import math
+import os
+import platform
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from proteus_edge.model import metrics, targets
+from proteus_edge.core.errors import UserError
 from proteus_edge.core.report import write_json
+from proteus_edge.model import metrics, targets
 
 DECKS = ("L0", "L1", "L2", "L3")
 
@@ -149,11 +161,16 @@ def write_report(out: Path, vessel: Path, times: dict, skipped: list, wall_s: fl
                        for p, e in evals.items()},
               "targets": target_rows, "latency": latency, "serial": serial,
               "replay": {"processed": run.get("processed"), "accuracy": run.get("accuracy"),
+                         "accuracy_by_status": run.get("accuracy_by_status"),
                          "deck_accuracy": run.get("deck_accuracy"), "status": run.get("status"),
                          "dropped_stale": run.get("dropped_stale")},
               "export": {k: export.get(k) for k in ("precision", "stage2_precision",
-                                                    "parity_precision", "times", "bundle_bytes")},
-              "step_times_s": times, "skipped_steps": skipped, "wall_s": round(wall_s, 1)}
+                                                    "parity_precision",
+                                                    "stage2_int8_mean_change_pct", "times",
+                                                    "bundle_bytes")},
+              "step_times_s": times, "skipped_steps": skipped, "wall_s": round(wall_s, 1),
+              "machine": machine(), "commit": commit(),
+              "finished": datetime.date.today().isoformat()}
     figures = []
     if (out / "run.mcap").is_file() and (out / "bundle" / "map.npz").is_file():
         from proteus_edge.core.ship import XHZ_DECKS
@@ -213,3 +230,186 @@ def write_report(out: Path, vessel: Path, times: dict, skipped: list, wall_s: fl
     lines += [f"![{Path(p).stem}]({Path(p).name})" for p in figures]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     return report
+
+
+# --- the README's figures block -----------------------------------------------------------------
+
+BLOCK_START = "<!-- demo-figures:start -->"
+BLOCK_END = "<!-- demo-figures:end -->"
+
+
+def machine() -> dict:
+    """The CPU the figures were measured on: int8 speed depends on it (VNNI or not)."""
+    info = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    flags = set(info.get("flags", "").split())
+    return {"cpu": info.get("model name") or platform.processor() or platform.machine(),
+            "cores": os.cpu_count(),
+            "vnni": bool(flags & {"avx512_vnni", "avx_vnni"}) if flags else None}
+
+
+def commit() -> str | None:
+    """The short commit of the checkout this code runs from (+ "-dirty" with local changes), or
+    None outside a git checkout."""
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return head.stdout.strip() + ("-dirty" if dirty else "")
+
+
+def _get(d, *keys):
+    for k in keys:
+        if not isinstance(d, dict) or d.get(k) is None:
+            return None
+        d = d[k]
+    return d
+
+
+def _num(v, fmt: str, unit: str = "") -> str:
+    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) \
+        else f"{v:{fmt}}{unit}"
+
+
+def figures_markdown(report: dict) -> str:
+    """The README's figures table from one demo report.json (what `write_report` returns):
+    the text between the block's markers. Figures the report lacks show as "–"."""
+    m = report.get("machine") or {}
+    vnni = {True: ", VNNI", False: ", no VNNI"}.get(m.get("vnni"), "")
+    cores = f", {m['cores']} cores" if m.get("cores") else ""
+    where = f"{m.get('cpu') or 'an unrecorded CPU'}{cores}{vnni}"
+    at = f"`{report['commit']}`" if report.get("commit") else "an unrecorded commit"
+    when = f" on {report['finished']}" if report.get("finished") else ""
+    wall = _get(report, "wall_s")
+    lines = [f"`make demo` at {at}{when} on {where}, "
+             f"{_num(wall and wall / 60, '.1f', ' min')} (cached: "
+             f"{', '.join(report.get('skipped_steps') or []) or 'nothing'}). Survey test split "
+             "unless it says otherwise; errors are means over the decks.", "",
+             "| what | figure | in `demo-out/` |", "|---|---|---|"]
+    x = _get(report, "eval", "xhz", "mean_over_decks") or {}
+    c = _get(report, "eval", "closed-loop") or {}
+    s = _get(report, "eval", "separate-run") or {}
+    cm, sm = c.get("mean_over_decks") or {}, s.get("mean_over_decks") or {}
+    lines.append(f"| retrieval R@1 / R@5 (0.5 m) | {_num(x.get('r1'), '.1f', ' %')} / "
+                 f"{_num(x.get('r5'), '.1f', ' %')} | `eval-xhz.json` |")
+    lines.append(f"| stage 1 → stage 2, paper protocol (true history) | "
+                 f"{_num(x.get('stage1_mean'), '.2f', ' m')} → "
+                 f"{_num(x.get('stage2_mean'), '.3f', ' m')} | `eval-xhz.json` |")
+    ratio = (cm["stage2_mean"] / x["stage2_mean"]
+             if cm.get("stage2_mean") is not None and x.get("stage2_mean") else None)
+    lines.append(f"| closed loop (own history): stage 2; the tracker's reference alone; "
+                 f"deck right | {_num(cm.get('stage2_mean'), '.3f', ' m')} "
+                 f"({_num(ratio, '.2f', '×')} the paper protocol); "
+                 f"{_num(cm.get('own_ref_mean'), '.3f', ' m')}; "
+                 f"{_num(c.get('deck_right'), '.1f', ' %')} | `eval-closed-loop.json` |")
+    lines.append(f"| inspection runs: stage 1 → stage 2; deck right | "
+                 f"{_num(sm.get('stage1_mean'), '.1f', ' m')} → "
+                 f"{_num(sm.get('stage2_mean'), '.2f', ' m')}; "
+                 f"{_num(s.get('deck_right'), '.1f', ' %')} | `eval-separate-run.json` |")
+    rows = report.get("targets") or []
+    if rows:
+        missed = [r["target"] for r in rows if not r.get("met")]
+        lines.append(f"| model targets met | {len(rows) - len(missed)} of {len(rows)}"
+                     + (f" (missed: {'; '.join(missed)})" if missed else "")
+                     + " | `report.md` |")
+    rp = report.get("replay") or {}
+    status = rp.get("status") or {}
+    ok = _get(rp, "accuracy_by_status", "ok") or {}
+    ok_err = f" (mean {ok['mean_m']:.2f} m)" if ok.get("mean_m") is not None else ""
+    lines.append(f"| edge replay, 5 Hz: frames; ok, coarse, lost; deck right | "
+                 f"{_num(rp.get('processed'), 'd')}; {status.get('ok', '–')}{ok_err}, "
+                 f"{status.get('coarse', '–')}, {status.get('lost', '–')}; "
+                 f"{_num(rp.get('deck_accuracy') and 100 * rp['deck_accuracy'], '.1f', ' %')} "
+                 f"| `run.json` |")
+    lat = report.get("latency") or {}
+    threads = lat.get("threads") or 1
+    lines.append(f"| latency p50 / p99 ({threads} thread{'s' * (threads > 1)}); top rate; "
+                 f"peak RSS | {_num(lat.get('e2e_p50_ms'), '.1f')} / "
+                 f"{_num(lat.get('e2e_p99_ms'), '.1f', ' ms')}; "
+                 f"{_num(lat.get('max_speed_fps'), '.1f', ' frames/s')}; "
+                 f"{_num(lat.get('peak_rss_mb'), '.0f', ' MB')} | `run.json`, `run-max.json` |")
+    ser = report.get("serial") or {}
+    lines.append(f"| serial into `listen`: POSE frames received; CRC errors | "
+                 f"{_num(ser.get('pose_frames_received'), 'd')} of "
+                 f"{_num(ser.get('frames_sent'), 'd')} sent; "
+                 f"{_num(ser.get('crc_errors'), 'd')} | `serial.json` |")
+    ex = report.get("export") or {}
+    par = _get(ex, "parity_precision", "mean_over_decks") or {}
+    if ex.get("precision"):
+        lines.append(f"| {ex['precision']} against fp32: R@1; stage-2 mean "
+                     f"| {_num(par.get('r1_change'), '+.1f', ' points')}; "
+                     f"{_num(par.get('stage2_mean_change_pct'), '+.1f', ' %')} (stage 2 "
+                     f"{ex.get('stage2_precision') or '–'}) | `export.json` |")
+    return "\n".join(lines)
+
+
+def replace_block(text: str, block: str, where: str = "README") -> str:
+    """`text` with the part between the figures markers replaced by `block`."""
+    pattern = re.compile(re.escape(BLOCK_START) + r".*?" + re.escape(BLOCK_END), re.S)
+    found = pattern.findall(text)
+    if len(found) != 1:
+        raise UserError(f"{where} must hold one {BLOCK_START} ... {BLOCK_END} block "
+                        f"(found {len(found)})")
+    return pattern.sub(lambda _: f"{BLOCK_START}\n{block}\n{BLOCK_END}", text)
+
+
+def update_readme(path: Path, report: dict) -> bool:
+    """Rewrite the figures block of the markdown file at `path` from `report`; True when the
+    file changed."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path} does not exist")
+    old = path.read_text()
+    new = replace_block(old, figures_markdown(report), str(path))
+    if new != old:
+        path.write_text(new)
+    return new != old
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m proteus_edge.demo_report",
+        description="Rewrite a README's demo-figures block from a demo report.json (for "
+                    "maintainers, after `make demo`).")
+    p.add_argument("--readme", type=Path, default=Path("README.md"),
+                   help="the markdown file holding the block (default README.md)")
+    p.add_argument("--report", type=Path, default=Path("demo-out/report.json"),
+                   help="the demo's report (default demo-out/report.json)")
+    p.add_argument("--commit", help="the commit the demo ran at, when the report has none")
+    args = p.parse_args(argv)
+    try:
+        if not args.report.is_file():
+            raise UserError(f"{args.report} does not exist (run `make demo` first)")
+        report = json.loads(args.report.read_text())
+        if args.commit:
+            report["commit"] = args.commit
+        if not report.get("machine"):   # a report from before it recorded one
+            report["machine"] = machine()
+            print("demo_report: the report names no CPU; this machine's is used", file=sys.stderr)
+        run = args.report.parent / "run.json"
+        if not _get(report, "replay", "accuracy_by_status") and run.is_file():
+            report.setdefault("replay", {})["accuracy_by_status"] = \
+                json.loads(run.read_text()).get("accuracy_by_status")
+        changed = update_readme(args.readme, report)
+    except UserError as exc:
+        print(f"demo_report: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    print(f"{args.readme}: figures block {'rewritten' if changed else 'unchanged'}",
+          file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

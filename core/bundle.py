@@ -45,7 +45,7 @@ MANIFEST = "manifest.json"
 SIGNATURE = "manifest.json.sig"
 REQUIRED_FILES = ("stage1.onnx", "stage2.onnx", "map.npz", "calib.yaml")
 
-# The model IO contract the edge runtime speaks (DESIGN.md, "Stage-1 model", "Stage-2 regressor").
+# The model IO contract the edge runtime speaks (docs/design.md, "Contracts").
 STAGE1_INPUT = "image"                              # float32 [N,3,H,W] RGB 0..1
 STAGE1_OUTPUTS = ("descriptor", "feature")          # [N,D] L2-normalized, [N,F]
 STAGE2_INPUTS = ("query_feature", "ref_features", "ref_positions", "azimuths")

@@ -291,7 +291,7 @@ def main(argv=None) -> int:
 
 def _stage2_calibration(table, featq, norm) -> dict:
     """Stage-2 calibration tuples built like export's (export/main.py step 5)."""
-    from proteus_edge.model.train_stage2 import history_rows
+    from proteus_edge.model.data import history_rows
 
     rng = np.random.default_rng(0)
     p1, p2, p3 = history_rows(table)

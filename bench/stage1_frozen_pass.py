@@ -36,8 +36,8 @@ def main(argv=None) -> int:
 
     import torch
 
-    from proteus_edge.model.data import crop_table, load_survey, load_view, to_tensor
-    from proteus_edge.model.encode import SplitStage1, descriptors_features
+    from proteus_edge.model.data import crop_table, load_survey, load_view
+    from proteus_edge.model.encode import SplitStage1, descriptors_features, to_tensor
     from proteus_edge.model.frozen_onnx import FrozenRunner, torch_frozen_acts
     from proteus_edge.model.stage1 import Stage1Model
     from proteus_edge.core.report import progress

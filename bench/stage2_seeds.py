@@ -144,7 +144,7 @@ def main(argv=None) -> int:
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.encode import DEFAULT_CACHE
     from proteus_edge.model.stage2 import read_stage2_config
-    from proteus_edge.model.train import survey_features
+    from proteus_edge.model.encode import survey_features
     from proteus_edge.model.train_stage2 import train_stage2
     from proteus_edge.core.report import progress, write_json
 

@@ -234,7 +234,7 @@ def export(models: Path, data: Path, out: Path, precision: str = "int8", calib_i
         # 5. stage 2 at int8 when it holds accuracy
         stage2_path, report["stage2_precision"] = s2_fp32, "fp32"
         if precision == "int8":
-            from proteus_edge.model.train_stage2 import history_rows
+            from proteus_edge.model.data import history_rows
 
             # Calibration tuples as the paper trains: four adjacent frames of one yaw.
             p1, p2, p3 = history_rows(table)

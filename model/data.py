@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from proteus_edge.calib.equirect import CropSpec, crop
@@ -105,8 +106,6 @@ def crop_table(ds: XHZDataset, yaws=YAWS, splits=None) -> CropTable:
 def load_view(ds: XHZDataset, view: View, size: int, hfov: float = 120.0) -> np.ndarray:
     """RGB uint8 [size, size, 3]: the dataset's crop file, else cut from the panorama with the
     calib/ geometry. Resized with INTER_AREA when the stored crop has another size."""
-    import cv2
-
     path = ds.view_path(view)
     if path.is_file():
         img = read_image(path)
@@ -123,12 +122,14 @@ def load_pano(ds: XHZDataset, view: View) -> np.ndarray | None:
     return np.ascontiguousarray(read_image(path)[:, :, ::-1]) if path.is_file() else None
 
 
-def to_tensor(images: list[np.ndarray]):
-    """List of RGB uint8 HxWx3 -> float32 [N,3,H,W] in 0..1."""
-    import torch
-
-    arr = np.stack(images).astype(np.float32) / 255.0
-    return torch.from_numpy(arr).permute(0, 3, 1, 2).contiguous()
+def history_rows(table: CropTable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every row: rows of the same scene and yaw at t-1, t-2, t-3 (-1 where missing)."""
+    lut = table.lookup()
+    prev = np.full((len(table), 3), -1, np.int64)
+    for r, (s, i, y) in enumerate(zip(table.scene, table.index, table.yaw)):
+        for k in range(3):
+            prev[r, k] = lut.get((s, int(i) - k - 1, int(y)), -1)
+    return prev[:, 0], prev[:, 1], prev[:, 2]
 
 
 def positives_mask(xy_a, deck_a, yaw_a, xy_b, deck_b, yaw_b, radius: float = 0.5,

@@ -21,12 +21,18 @@ from torch import nn
 
 from proteus_edge.calib.equirect import CropSpec
 from proteus_edge.model.crops_torch import augment, crop_batch
-from proteus_edge.model.data import CropTable, load_pano, load_view, to_tensor
+from proteus_edge.model.data import CropTable, load_pano, load_view
 from proteus_edge.model.frozen_onnx import FrozenRunner, frozen_digest
-from proteus_edge.model.stage1 import Stage1Model
+from proteus_edge.model.stage1 import Stage1Model, load_stage1, read_stage1_config
 from proteus_edge.core.report import progress
 
 DEFAULT_CACHE = Path(".cache") / "model"
+
+
+def to_tensor(images: list[np.ndarray]):
+    """List of RGB uint8 HxWx3 -> float32 [N,3,H,W] in 0..1."""
+    arr = np.stack(images).astype(np.float32) / 255.0
+    return torch.from_numpy(arr).permute(0, 3, 1, 2).contiguous()
 
 
 class SplitStage1:
@@ -171,3 +177,13 @@ def encode_images(model: Stage1Model, ds, table: CropTable, size: int, batch: in
         d.append(dd.numpy())
         f.append(ff.numpy())
     return np.concatenate(d), np.concatenate(f)
+
+
+def survey_features(models_dir, ds, table, cache_dir):
+    """Descriptors + features of every survey crop with M's stage 1 (through the cache)."""
+    model = load_stage1(models_dir)
+    cfg = read_stage1_config(models_dir)
+    split = SplitStage1(model, cfg.get("trainable_blocks", 0))
+    acts = cached_activations(split, ds, table, model.spec.input_size, cache_dir,
+                              description="stage 1: frozen pass")
+    return descriptors_features(split, acts)

@@ -11,41 +11,30 @@ ablations). Frozen activations are cached under `--cache` (default .cache/model)
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
-from proteus_edge.core.ship import CoordNorm
 from proteus_edge.core.errors import UserError
+from proteus_edge.core.report import write_json
+from proteus_edge.core.ship import CoordNorm
+from proteus_edge.core.views import SINGLE
+from proteus_edge.model import confidence
 from proteus_edge.model.data import crop_table, load_survey
-from proteus_edge.model.encode import DEFAULT_CACHE, SplitStage1, cached_activations, descriptors_features
-from proteus_edge.model.stage1 import load_stage1, read_stage1_config, save_stage1
-from proteus_edge.model.stage2 import save_stage2
+from proteus_edge.model.encode import DEFAULT_CACHE, descriptors_features, survey_features
+from proteus_edge.model.evaluate import evaluate
+from proteus_edge.model.stage1 import read_stage1_config, save_stage1
+from proteus_edge.model.stage2 import read_stage2_config, save_stage2, view_offsets
 from proteus_edge.model.train_stage1 import train_stage1
 from proteus_edge.model.train_stage2 import PAPER_SCHEDULE, train_stage2
-from proteus_edge.core.report import write_json
-
-
-def survey_features(models_dir, ds, table, cache_dir):
-    """Descriptors + features of every survey crop with M's stage 1 (through the cache)."""
-    model = load_stage1(models_dir)
-    cfg = read_stage1_config(models_dir)
-    split = SplitStage1(model, cfg.get("trainable_blocks", 0))
-    acts = cached_activations(split, ds, table, model.spec.input_size, cache_dir,
-                              description="stage 1: frozen pass")
-    return descriptors_features(split, acts)
 
 
 def fit_confidence(data, models_dir, cache_dir) -> dict:
     """Fit M/confidence.json on the val split walked in closed loop (as the device runs): with
     M's retrieval views, and, where those are several, again with the boresight crop alone
     (the "single_view" entry: perspective cameras and --single-view)."""
-    from proteus_edge.model import confidence
-    from proteus_edge.model.evaluate import evaluate
-    from proteus_edge.model.stage2 import read_stage2_config, view_offsets
-    from proteus_edge.core.views import SINGLE
-
     def fit_on(views):
         pq = evaluate(data, models_dir, "closed-loop", cache_dir, split="val",
                       views=views)["_per_query"]
@@ -69,7 +58,6 @@ def fit_confidence(data, models_dir, cache_dir) -> dict:
 
 def copy_stage1(src_dir, out) -> None:
     """Share one trained stage 1 between models folders (stage-2 variants, ablations)."""
-    import shutil
     for name in ("stage1.pt", "stage1.json"):
         src = Path(src_dir) / name
         if not src.is_file():

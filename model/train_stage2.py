@@ -9,7 +9,7 @@ Tuple roles (matching inference, where r1 is retrieved and r2, r3 are the two pr
       "retrieval"  drawn from the real stage-1 top-K of the query crop over the survey's train
                    crops (the query crop itself excluded), wrong ones included (beyond paper)
       "mixed"      either, 50/50 per sample
-      "tracker"    the best of the stage-1 top-K on the query's deck (what edge.tracker hands
+      "tracker"    the best of the stage-1 top-K on the query's deck (what core/tracker.py hands
                    stage 2 on the device), a uniform top-K pick (wrong ones) with
                    probability `r1_random` (beyond paper)
 History noise (beyond paper, `history_noise` metres): p_r2, p_r3 moved by a common Gaussian offset
@@ -30,7 +30,8 @@ import torch
 
 from proteus_edge.core.ship import CoordNorm
 from proteus_edge.core.errors import UserError
-from proteus_edge.model.data import CropTable
+from proteus_edge.model.data import CropTable, history_rows
+from proteus_edge.model.evaluate import closed_loop_val_error, rollout_errors
 from proteus_edge.model.metrics import retrieve
 from proteus_edge.model.stage2 import Stage2Model, stage2_loss
 from proteus_edge.core.report import progress
@@ -100,16 +101,6 @@ def check_share(flag: str, value: float) -> None:
     """A share option must lie in [0, 1]; the error names the flag."""
     if not 0.0 <= value <= 1.0:
         raise UserError(f"{flag} {value}: give a share in [0, 1]")
-
-
-def history_rows(table: CropTable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For every row: rows of the same scene and yaw at t-1, t-2, t-3 (-1 where missing)."""
-    lut = table.lookup()
-    prev = np.full((len(table), 3), -1, np.int64)
-    for r, (s, i, y) in enumerate(zip(table.scene, table.index, table.yaw)):
-        for k in range(3):
-            prev[r, k] = lut.get((s, int(i) - k - 1, int(y)), -1)
-    return prev[:, 0], prev[:, 1], prev[:, 2]
 
 
 def retrieval_topk(desc: np.ndarray, queries: np.ndarray, db: np.ndarray, k: int) -> np.ndarray:
@@ -266,7 +257,6 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
     t0 = time.time()
     for epoch in range(1, cfg["epochs"] + 1):
         if cfg["history"] == "rollout" and epoch > 1:
-            from proteus_edge.model.evaluate import rollout_errors
             own_err = np.full((len(table), 2), np.nan)
             own_err[train_rows] = rollout_errors(model, norm, table, desc, feats, train_rows)
             e = np.linalg.norm(own_err[train_rows], axis=1)
@@ -302,7 +292,6 @@ def train_stage2(table: CropTable, desc: np.ndarray, feats: np.ndarray, norm: Co
                                  - table.xy[q], axis=1)
             v = v_true = float(err.mean())
             if cfg["select_on"] == "closed-loop":
-                from proteus_edge.model.evaluate import closed_loop_val_error
                 v = closed_loop_val_error(model, norm, table, crop_desc, feats, views)
             report["val_true_history_mean_m_by_epoch"].append(v_true)
         else:

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from proteus_edge.model.data import crop_table, load_survey, load_view, to_tensor
+from proteus_edge.model.data import crop_table, load_survey, load_view
 from proteus_edge.model.encode import (SplitStage1, activations_key, cached_activations,
-                                       descriptors_features)
+                                       descriptors_features, to_tensor)
 from proteus_edge.model.frozen_onnx import FrozenRunner, frozen_digest, torch_frozen_acts
 from proteus_edge.model.stage1 import Stage1Model
 

@@ -26,12 +26,20 @@ import math
 import time
 from dataclasses import dataclass, field, fields
 
+import cv2
 import numpy as np
+import onnxruntime as ort
+import yaml
+from threadpoolctl import threadpool_limits
 
+from proteus_edge.calib.camera import load_calib, undistort_to_crop
 from proteus_edge.calib.equirect import CropSpec, crop_maps
 from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_INPUTS, STAGE2_OUTPUT,
                                       Bundle)
-from proteus_edge.core.tracker import DeckVote, Tracker, TrackerConfig  # noqa: F401 (re-export)
+from proteus_edge.core.policy import (OK_CONFIDENCE, confidence_model, cues, predict, sent_as_ok,
+                                      stated_confidence)
+from proteus_edge.core.retrieval import top_k
+from proteus_edge.core.tracker import Tracker, TrackerConfig
 from proteus_edge.core.errors import UserError
 from proteus_edge.core.ort_session import session_options
 from proteus_edge.core.views import SINGLE, check_offsets, place_descriptors, query_place
@@ -39,61 +47,12 @@ from proteus_edge.core.views import SINGLE, check_offsets, place_descriptors, qu
 log = logging.getLogger("proteus_edge.edge.localizer")
 
 MAP_KEYS = ("descriptors", "features", "positions", "yaw", "deck", "source_ids")
-_BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                 "openblas_set_num_threads64_", "openblas_set_num_threads",
-                 "MKL_Set_Num_Threads")
 
 
-def limit_blas_threads(n: int) -> bool:
+def limit_blas_threads(n: int) -> None:
     """Pin numpy's BLAS to `n` threads (the retrieval matmul). On a busy 2-core board a
-    multi-threaded sgemv was measured 16x slower than one thread (14.8 vs 0.9 ms for 6000x512).
-    Best effort, like threadpoolctl: finds the loaded BLAS and calls its setter."""
-    import ctypes
-
-    try:
-        with open("/proc/self/maps") as fh:
-            libs = {line.split()[-1] for line in fh
-                    if ("blas" in line.lower() or "mkl" in line.lower()) and ".so" in line}
-    except OSError:
-        return False
-    done = False
-    for path in sorted(libs):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in _BLAS_SETTERS:
-            fn = getattr(lib, name, None)
-            if fn is not None:
-                fn(ctypes.c_int(int(n)))
-                done = True
-                break
-    return done
-
-
-def sent_as_ok(consistent, deck_doubt, confidence, ok_confidence: float):
-    """The "ok" status of a frame whose stage 2 ran: the track agrees with the reference, the
-    deck is not in doubt (core/tracker.py), whatever the model says otherwise, and the
-    confidence reaches `ok_confidence`. Scalars or arrays (`proteus-edge eval` uses it too)."""
-    return np.logical_and(np.logical_and(consistent, np.logical_not(deck_doubt)),
-                          np.asarray(confidence) >= ok_confidence)
-
-
-def confidence_model(calibration, several_views: bool) -> dict | None:
-    """The logistic confidence model (model/confidence.py's file, the manifest's "confidence")
-    for estimates retrieved with several views (its top level) or with the boresight crop alone
-    (its "single_view" entry when it has one, else the top level); None when there is none.
-    `proteus-edge eval` picks its model with this too."""
-    valid = lambda m: isinstance(m, dict) and "weights" in m
-    if not valid(calibration):
-        return None
-    single = calibration.get("single_view")
-    return single if not several_views and valid(single) else calibration
-
-
-def stated_confidence(confidence, deck_doubt, cap: float):
-    """The confidence as sent: at most `cap` while the deck is in doubt. Scalars or arrays."""
-    return np.where(deck_doubt, np.minimum(confidence, cap), confidence)
+    multi-threaded sgemv was measured 16x slower than one thread (14.8 vs 0.9 ms for 6000x512)."""
+    threadpool_limits(limits=n, user_api="blas")
 
 
 @dataclass
@@ -119,7 +78,7 @@ class LocalizerConfig:
     ref_gate_m: float = TrackerConfig.ref_gate_m
     ref_gate_frames: int = TrackerConfig.ref_gate_frames
     ref_gate_hold: bool = TrackerConfig.ref_gate_hold
-    ok_confidence: float = 0.2      # stage 2 ran but confidence below this: coarse
+    ok_confidence: float = OK_CONFIDENCE    # stage 2 ran but confidence below this: coarse
     # retrieve a panorama with its boresight crop alone, as a perspective camera does: one
     # stage-1 pass per frame instead of one per view, for a board that cannot afford the views
     # (the models were trained with them, so expect the single-crop figures or worse)
@@ -152,8 +111,6 @@ class Estimate:
 class Localizer:
     def __init__(self, bundle: Bundle, threads: int = 1, config: LocalizerConfig | None = None,
                  pano_yaw_deg: float | None = None):
-        import onnxruntime as ort
-
         self.bundle = bundle
         self.config = config or LocalizerConfig()
         m = bundle.manifest
@@ -210,12 +167,6 @@ class Localizer:
     # ------------------------------------------------------------------ loading
     def _load_camera(self):
         path = self.bundle.file("calib.yaml")
-        try:
-            from proteus_edge.calib.camera import load_calib
-        except ImportError:
-            return None
-        import yaml
-
         doc = yaml.safe_load(path.read_text()) if path.is_file() else None
         if not isinstance(doc, dict) or doc.get("camera") is None:
             return None      # a panorama-only bundle: no perspective camera to reproject
@@ -373,8 +324,6 @@ class Localizer:
 
     def make_query(self, frame) -> tuple[np.ndarray, float]:
         """The frame in the map's crop geometry (into a reused buffer) and its azimuth."""
-        import cv2
-
         image = frame.image
         if frame.kind == "pano":
             self._cut_pano(image, self.pano_specs[0], self._crop)
@@ -391,8 +340,6 @@ class Localizer:
                             "the bundle) to be reprojected to the map's crop")
         cam_crop = self._camera_crops.get(size)
         if cam_crop is None:
-            from proteus_edge.calib.camera import undistort_to_crop
-
             if size != (self.camera.width, self.camera.height):
                 raise UserError(f"camera image is {size[0]}x{size[1]} but calib.yaml is for "
                                 f"{self.camera.width}x{self.camera.height}")
@@ -404,8 +351,6 @@ class Localizer:
     @staticmethod
     def _cut_pano(image, spec: CropSpec, dst: np.ndarray) -> None:
         """One crop of a panorama into `dst`, through the remap tables cached per pano size."""
-        import cv2
-
         h, w = image.shape[:2]
         map1, map2 = crop_maps(spec, w, h)
         cv2.remap(image, map1, map2, interpolation=cv2.INTER_LINEAR,
@@ -426,8 +371,6 @@ class Localizer:
         return outs[0]
 
     def localize(self, frame) -> Estimate:
-        import cv2
-
         cfg = self.config
         t0 = time.perf_counter()
         crop, azimuth = self.make_query(frame)
@@ -449,11 +392,7 @@ class Localizer:
         else:
             q = desc[0].astype(np.float32, copy=False)
             np.dot(self.descriptors, q / max(float(np.linalg.norm(q)), 1e-12), out=self._sims)
-        k = min(cfg.top_k, len(self._sims))
-        top = np.argpartition(-self._sims, k - 1)[:k] if k < len(self._sims) else \
-            np.arange(len(self._sims))
-        top = top[np.argsort(-self._sims[top])]
-        top_sims = self._sims[top]
+        top, top_sims = top_k(self._sims, cfg.top_k)
         t3 = time.perf_counter()
 
         # The tracker decides the deck, picks the reference (re-ranked by the track) and hands
@@ -515,16 +454,11 @@ class Localizer:
 
     def _calibrated_confidence(self, m: dict, ref: int, top_sims: np.ndarray, position,
                                history) -> float:
-        """P(error <= threshold) from the logistic model `m` of model/confidence.py, on the cues
-        it was fitted with: top-1 similarity, top-1 - top-2 margin, log distance of r1 to the
-        history centroid, log distance of the estimate to p_init, max similarity weight."""
+        """P(error <= threshold) from the logistic model `m` (core/policy.py) on this frame's
+        cues: its top-K similarities, the reference, the history, the estimate and stage 2's
+        p_init and similarity weights."""
         hist = np.array([h[1] for h in history], np.float64)
         p_init = self.norm.denormalize(self._stage2_extra["p_init"][0].astype(np.float64))
-        w_max = float(np.max(self._stage2_extra["weights"][0]))
-        margin = float(top_sims[0] - top_sims[1]) if len(top_sims) > 1 else 0.0
-        x = np.array([float(top_sims[0]), margin,
-                      math.log(float(np.linalg.norm(self.positions[ref] - hist.mean(0))) + 0.05),
-                      math.log(float(np.linalg.norm(position - p_init)) + 0.05), w_max])
-        z = (x - np.asarray(m["mean"])) / np.asarray(m["std"])
-        logit = float(np.clip(z @ np.asarray(m["weights"]) + float(m["bias"]), -30, 30))
-        return 1.0 / (1.0 + math.exp(-logit))
+        x = cues(top_sims[None], self.positions[ref][None], hist[None], position[None],
+                 p_init[None], np.reshape(self._stage2_extra["weights"], (1, -1)))
+        return float(predict(m, x)[0])

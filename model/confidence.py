@@ -1,6 +1,6 @@
-"""A calibrated confidence for each stage-2 estimate (beyond the paper), numpy only so the edge
-and export can evaluate it: P(stage-2 error <= threshold) from a logistic model on cues the
-device has at run time:
+"""Fitting the calibrated confidence of each stage-2 estimate (beyond the paper): P(stage-2
+error <= threshold) from a logistic model on cues the device has at run time (the cues and the
+model's evaluation live in core/policy.py, where the edge and the eval both run them):
     top-1 cosine similarity, top-1 minus top-2 similarity (retrieval margin),
     log distance between r1 and the history centroid (reference spread / disagreement),
     log distance between the estimate and p_init, max similarity weight w_sim.
@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-FEATURES = ("sim_top1", "margin", "log_r1_hist_dist", "log_est_pinit_dist", "w_max")
+from proteus_edge.core.policy import FEATURES
+
 THRESHOLD_M = 0.5
 # Ridge strength on the standardized cues. The val walk is small (~190 estimates on the demo
 # vessel) and its success rate is not the test's (0.72 vs 0.64), so the fit is pulled toward
@@ -31,16 +32,6 @@ THRESHOLD_M = 0.5
 # at 10.
 L2 = 10.0
 MIN_FIT_ESTIMATES = 10      # fewer stage-2 estimates on the val walk: no confidence model
-
-
-def cues(sims: np.ndarray, r1_xy, hist_xy, est_xy, pinit_xy, weights) -> np.ndarray:
-    """sims [N,>=2] (sorted top-K similarities), r1_xy [N,2], hist_xy [N,2,2], est/pinit [N,2],
-    weights [N,3] -> [N, len(FEATURES)]."""
-    margin = sims[:, 0] - (sims[:, 1] if sims.shape[1] > 1 else 0.0)
-    spread = np.linalg.norm(r1_xy - hist_xy.mean(axis=1), axis=1)
-    moved = np.linalg.norm(est_xy - pinit_xy, axis=1)
-    return np.stack([sims[:, 0], margin, np.log(spread + 0.05), np.log(moved + 0.05),
-                     weights.max(axis=1)], axis=1)
 
 
 def fit(x: np.ndarray, correct: np.ndarray, l2: float = L2, iters: int = 200) -> dict:
@@ -60,11 +51,6 @@ def fit(x: np.ndarray, correct: np.ndarray, l2: float = L2, iters: int = 200) ->
     return {"features": list(FEATURES), "mean": mean.tolist(), "std": std.tolist(),
             "weights": w[:-1].tolist(), "bias": float(w[-1]), "threshold_m": THRESHOLD_M,
             "n_fit": int(len(x)), "fit_accuracy_rate": float(y.mean())}
-
-
-def predict(model: dict, x: np.ndarray) -> np.ndarray:
-    z = (x - np.asarray(model["mean"])) / np.asarray(model["std"])
-    return 1 / (1 + np.exp(-np.clip(z @ np.asarray(model["weights"]) + model["bias"], -30, 30)))
 
 
 def save(model: dict, models_dir) -> None:

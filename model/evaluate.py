@@ -20,26 +20,20 @@ only where they are database crops themselves, so no query image leaks into the 
 """
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 import torch
 
-from proteus_edge.core.ship import CoordNorm, deck_exits
-from proteus_edge.edge.localizer import (LocalizerConfig, confidence_model, sent_as_ok,
-                                         stated_confidence)
-from proteus_edge.core.tracker import Tracker, TrackerConfig
+from proteus_edge.core import policy
 from proteus_edge.core.errors import UserError
-from proteus_edge.model import confidence, metrics
-from proteus_edge.model.data import crop_table, load_survey, run_roots
-from proteus_edge.model.encode import DEFAULT_CACHE
-from proteus_edge.model.stage1 import read_stage1_config
-from proteus_edge.model.stage2 import load_stage2, read_stage2_config, view_offsets
-from proteus_edge.model.train import survey_features
-from proteus_edge.model.train_stage2 import history_rows
+from proteus_edge.core.ship import CoordNorm, deck_exits
+from proteus_edge.core.tracker import Tracker, TrackerConfig
 from proteus_edge.core.views import SINGLE, check_offsets, place_descriptors
 from proteus_edge.core.xhz import XHZDataset
+from proteus_edge.model import confidence, metrics
+from proteus_edge.model.data import crop_table, history_rows, load_survey, run_roots
+from proteus_edge.model.encode import DEFAULT_CACHE, survey_features
+from proteus_edge.model.stage1 import read_stage1_config
+from proteus_edge.model.stage2 import load_stage2, read_stage2_config, view_offsets
 
 PROTOCOLS = ("xhz", "closed-loop", "separate-run")
 
@@ -108,9 +102,9 @@ def _errors(est: dict[str, np.ndarray], gt: np.ndarray) -> dict[str, np.ndarray]
 
 def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db_feat, db_yaw,
                 tracker_config=None, exits=None, deck_best=None, true_xy=None):
-    """Walk every sequence in order as the device does: edge.tracker picks the reference and
-    keeps the history (the system's own estimates); sequences step in lockstep so stage 2 runs
-    batched. Before a track holds two estimates the output is the reference's position (coarse);
+    """Walk every sequence in order as the device does: the tracker (core/tracker.py) picks the
+    reference and keeps the history (the system's own estimates); sequences step in lockstep so
+    stage 2 runs batched. Before a track holds two estimates the output is the reference's position (coarse);
     a lost frame (the tracker's rule) gives the reference's position and drops the track.
     `exits` ({deck: [n, 2]}) turns on the tracker's deck-exit rule; `deck_best` (the output of
     metrics.best_per_group over the database decks) gives it each deck's best reference, as the
@@ -173,7 +167,7 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
     """One models folder under one protocol. `split` (xhz/closed-loop): the survey split whose
     yaw-0 crops are the queries ("val" is used to fit the confidence). `views`: the retrieval
     views (None: the models folder's; SINGLE: the boresight crop alone, as `--single-view`).
-    `tracker_config`: the closed-loop tracker's rules (None: edge.tracker's defaults)."""
+    `tracker_config`: the closed-loop tracker's rules (None: core/tracker.py's defaults)."""
     if protocol not in PROTOCOLS:
         raise UserError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     if split not in ("test", "val"):
@@ -223,13 +217,14 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
         out["runs"] = list(runs)
     summary, per = score(protocol, table, feats, runner, queries, tracker_config)
     out |= summary
-    x = confidence.cues(per["sims"], per["r1_xy"], per["hist"], per["est"], per["pinit"],
-                        per["wts"])
-    conf_model = confidence_model(confidence.load(models_dir), len(views) > 1)
+    x = policy.cues(per["sims"], per["r1_xy"], per["hist"], per["est"], per["pinit"],
+                    per["wts"])
+    conf_model = policy.confidence_model(confidence.load(models_dir), len(views) > 1)
     if conf_model is not None:
-        model_conf = confidence.predict(conf_model, x)
+        model_conf = policy.predict(conf_model, x)
         # as the device states it: capped where the tracker's deck is in doubt
-        conf = stated_confidence(model_conf, per["doubt"], TrackerConfig.doubt_confidence)
+        conf = policy.stated_confidence(model_conf, per["doubt"],
+                                        TrackerConfig.doubt_confidence)
         ok2 = per["err"]["stage2"] <= conf_model["threshold_m"]
         out["confidence"] = {"threshold_m": conf_model["threshold_m"],
                              "mean_confidence": float(conf.mean()),
@@ -237,9 +232,9 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
                              "reliability": metrics.reliability(conf, ok2)}
         if protocol != "xhz":
             # the frames the device would send with status "ok": stage 2 ran (not coarse, not
-            # lost) and edge/localizer.py's rule
-            ok = ~per["coarse"] & ~per["lost"] & sent_as_ok(
-                per["consistent"], per["doubt"], model_conf, LocalizerConfig.ok_confidence)
+            # lost) and the device's rule (core/policy.py)
+            ok = ~per["coarse"] & ~per["lost"] & policy.sent_as_ok(
+                per["consistent"], per["doubt"], model_conf, policy.OK_CONFIDENCE)
             err = per["err"]["stage2"][ok]
             out["status_ok"] = {"n": int(ok.sum()), "share": float(ok.mean()),
                                 "mean_m": float(err.mean()) if len(err) else None,

@@ -1,7 +1,8 @@
 """The paper's evaluation metrics, torch-free (numpy only) so export/ can score ONNX models with
 the same code.
 
-- Retrieval: maximum cosine similarity (descriptors are L2-normalized, so a dot product), top-K.
+- Retrieval: maximum cosine similarity (descriptors are L2-normalized, so a dot product), top-K
+  (core/retrieval.py, as the edge picks them).
 - R@1 / R@5 (%): a query is a hit when one of its top-K references lies within 0.5 m (2D).
 - Errors (m): stage 1 (retrieved coordinates as the estimate), stage 2, and the baselines
   (constant-velocity extrapolation, similarity-weighted centroid p_init), each as mean and
@@ -12,6 +13,8 @@ the same code.
 from __future__ import annotations
 
 import numpy as np
+
+from proteus_edge.core.retrieval import top_k
 
 POSITIVE_RADIUS_M = 0.5
 DECKS = ("L0", "L1", "L2", "L3")
@@ -28,15 +31,11 @@ def retrieve(query_desc: np.ndarray, db_desc: np.ndarray, k: int = 5, chunk: int
     """Top-k database rows by cosine similarity for every query: (indices [Q,k], sims [Q,k])."""
     q = l2_normalize(query_desc)
     db = l2_normalize(db_desc)
-    k = min(k, len(db))
     idx, sims = [], []
     for s in range(0, len(q), chunk):
-        sim = q[s:s + chunk] @ db.T
-        top = np.argpartition(-sim, k - 1, axis=1)[:, :k]
-        part = np.take_along_axis(sim, top, axis=1)
-        order = np.argsort(-part, axis=1)
-        idx.append(np.take_along_axis(top, order, axis=1))
-        sims.append(np.take_along_axis(part, order, axis=1))
+        top, part = top_k(q[s:s + chunk] @ db.T, k)
+        idx.append(top)
+        sims.append(part)
     return np.concatenate(idx), np.concatenate(sims)
 
 

@@ -7,10 +7,12 @@ import json
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from edge_testkit import build_bundle, pano_image
 from proteus_edge.core.bundle import load_bundle
-from proteus_edge.edge.localizer import DeckVote, Localizer, LocalizerConfig
+from proteus_edge.core.tracker import DeckVote
+from proteus_edge.edge.localizer import Localizer, LocalizerConfig
 from proteus_edge.edge.sources import Frame
 from proteus_edge.core.errors import UserError
 
@@ -51,6 +53,18 @@ def test_retrieval_history_and_stage2_wiring(bundle_dir):
     assert all(e.confidence > 0.5 for e in estimates)
     loc.reset()
     assert loc.localize(_frame(5, 5)).status == "coarse"
+
+
+def test_numpy_blas_runs_on_the_localizer_threads(bundle_dir):
+    """The retrieval matmul's BLAS is pinned to the localizer's thread count, clamped to 1."""
+    blas = lambda: {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    if not blas():
+        pytest.skip("numpy has no BLAS that threadpoolctl can see")
+    with threadpool_limits(limits=None):         # puts numpy's own setting back afterwards
+        Localizer(load_bundle(bundle_dir, contract=True), threads=2)
+        assert blas() == {2}
+        Localizer(load_bundle(bundle_dir, contract=True), threads=0)
+        assert blas() == {1}
 
 
 def test_map_features_stay_half_precision_and_reach_stage2_exactly(bundle_dir):

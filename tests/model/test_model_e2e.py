@@ -61,7 +61,7 @@ def test_models_folder_contract(trained):
 
 
 def test_grid_scale_evens_the_two_parts_of_the_feature(trained):
-    from proteus_edge.model.train import survey_features
+    from proteus_edge.model.encode import survey_features
 
     data, M, cache, _ = trained
     report = json.loads((M / "train_report.json").read_text())["stage1"]
@@ -80,7 +80,7 @@ def test_confidence_is_fitted_for_the_views_and_for_the_crop_alone(trained, tmp_
     moved (to 4 and their median error) to give it both outcomes."""
     import shutil
 
-    from proteus_edge.edge.localizer import confidence_model
+    from proteus_edge.core.policy import confidence_model, predict
     from proteus_edge.model import confidence
     from proteus_edge.model.evaluate import evaluate
     from proteus_edge.model.train import fit_confidence
@@ -101,8 +101,7 @@ def test_confidence_is_fitted_for_the_views_and_for_the_crop_alone(trained, tmp_
     # eval with the crop alone reports that model's reliability
     r = evaluate(data, M2, "closed-loop", cache, views=(0,))
     cues, doubt = r["_per_query"]["cues"], r["_per_query"]["doubt"]
-    stated = lambda m: np.where(doubt, np.minimum(confidence.predict(m, cues), 0.5),
-                                confidence.predict(m, cues)).mean()
+    stated = lambda m: np.where(doubt, np.minimum(predict(m, cues), 0.5), predict(m, cues)).mean()
     assert r["view_offsets"] == [0]
     assert r["confidence"]["mean_confidence"] == pytest.approx(stated(single))
     assert r["confidence"]["mean_confidence"] != pytest.approx(stated(conf))

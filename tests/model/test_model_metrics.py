@@ -1,20 +1,11 @@
-"""model.metrics is numpy only (export/ scores ONNX models with it) and computes the paper's
-metrics."""
+"""model.metrics computes the paper's metrics (numpy only: export/ scores ONNX models with it,
+an import contract in .importlinter keeps it so)."""
 from __future__ import annotations
-
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from proteus_edge.model import metrics
-
-
-def test_metrics_module_does_not_import_torch():
-    code = "import sys; import proteus_edge.model.metrics; print('torch' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
 
 
 def test_retrieve_recall_and_summary():
@@ -54,14 +45,15 @@ def test_quarters_and_reliability():
 
 
 def test_confidence_fit_is_calibrated_on_held_out_data():
+    from proteus_edge.core.policy import FEATURES, predict
     from proteus_edge.model import confidence
 
     rng = np.random.default_rng(0)
-    x = rng.normal(size=(4000, len(confidence.FEATURES)))
+    x = rng.normal(size=(4000, len(FEATURES)))
     p_true = 1 / (1 + np.exp(-(1.5 * x[:, 0] - 2.0 * x[:, 2] + 0.3)))
     y = rng.random(4000) < p_true
     model = confidence.fit(x[:2000], y[:2000])
-    p = confidence.predict(model, x[2000:])
+    p = predict(model, x[2000:])
     assert metrics.reliability(p, y[2000:])["ece"] < 0.05
     assert np.corrcoef(p, p_true[2000:])[0, 1] > 0.97
     # a constant guess is badly calibrated on the same data: the check can fail

@@ -1,0 +1,60 @@
+"""What a frame whose stage 2 ran is sent as: its calibrated confidence and whether it is "ok".
+
+The edge runtime (edge/localizer.py, one frame at a time) and `proteus-edge eval` (model/,
+arrays of frames) run this same code, so the eval's figures are the device's:
+
+- the confidence: P(stage-2 error <= threshold) from the logistic model fitted on the survey's
+  val walk (model/confidence.py fits it; the models folder's confidence.json, the manifest's
+  "confidence"), on cues the device has at run time (`FEATURES`, computed by `cues`);
+- the model for a frame: the top level for estimates retrieved with several panorama views,
+  the "single_view" entry for the boresight crop alone (`confidence_model`);
+- the deck-doubt rule (core/tracker.py): while the deck is in doubt the confidence is capped
+  (`stated_confidence`) and the frame is never "ok" (`sent_as_ok`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+FEATURES = ("sim_top1", "margin", "log_r1_hist_dist", "log_est_pinit_dist", "w_max")
+OK_CONFIDENCE = 0.2     # stage 2 ran but the confidence is below this: sent as "coarse"
+
+
+def cues(sims: np.ndarray, r1_xy, hist_xy, est_xy, pinit_xy, weights) -> np.ndarray:
+    """sims [N,K] (top-K similarities, best first), r1_xy [N,2], hist_xy [N,2,2], est/pinit
+    [N,2], weights [N,3] -> [N, len(FEATURES)]. With one similarity the margin is 0."""
+    sims = np.asarray(sims, np.float64)
+    margin = sims[:, 0] - sims[:, 1] if sims.shape[1] > 1 else np.zeros(len(sims))
+    spread = np.linalg.norm(np.asarray(r1_xy) - np.asarray(hist_xy).mean(axis=1), axis=1)
+    moved = np.linalg.norm(np.asarray(est_xy) - np.asarray(pinit_xy), axis=1)
+    return np.stack([sims[:, 0], margin, np.log(spread + 0.05), np.log(moved + 0.05),
+                     np.asarray(weights).max(axis=1)], axis=1)
+
+
+def predict(model: dict, x: np.ndarray) -> np.ndarray:
+    """The logistic model's P(error <= threshold) for cues `x` [N, len(FEATURES)]."""
+    z = (x - np.asarray(model["mean"])) / np.asarray(model["std"])
+    return 1 / (1 + np.exp(-np.clip(z @ np.asarray(model["weights"]) + model["bias"], -30, 30)))
+
+
+def confidence_model(calibration, several_views: bool) -> dict | None:
+    """The confidence model for estimates retrieved with several views (the top level of
+    `calibration`) or with the boresight crop alone (its "single_view" entry when it has one,
+    else the top level); None when there is none."""
+    valid = lambda m: isinstance(m, dict) and "weights" in m
+    if not valid(calibration):
+        return None
+    single = calibration.get("single_view")
+    return single if not several_views and valid(single) else calibration
+
+
+def stated_confidence(confidence, deck_doubt, cap: float):
+    """The confidence as sent: at most `cap` while the deck is in doubt. Scalars or arrays."""
+    return np.where(deck_doubt, np.minimum(confidence, cap), confidence)
+
+
+def sent_as_ok(consistent, deck_doubt, confidence, ok_confidence: float):
+    """The "ok" status of a frame whose stage 2 ran: the track agrees with the reference, the
+    deck is not in doubt, whatever the model says otherwise, and the confidence reaches
+    `ok_confidence`. Scalars or arrays."""
+    return np.logical_and(np.logical_and(consistent, np.logical_not(deck_doubt)),
+                          np.asarray(confidence) >= ok_confidence)

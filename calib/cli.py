@@ -4,7 +4,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from proteus_edge.core.args import parse_size
 from proteus_edge.core.errors import UserError
+from proteus_edge.core.report import progress, write_json
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 
@@ -44,22 +46,8 @@ def register(subparsers) -> None:
     und.set_defaults(func=run_undistort)
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        parts = [int(p) for p in str(text).lower().split("x")]
-    except ValueError:
-        parts = []
-    if len(parts) == 1:
-        parts = parts * 2
-    if len(parts) != 2 or min(parts) < 8:
-        raise UserError(f"--size must be N or WxH pixels (at least 8), got {text!r}")
-    return parts[0], parts[1]
-
-
 def run_camera(args: argparse.Namespace) -> int:
     from proteus_edge.calib.camera import calibrate, parse_board
-    from proteus_edge.core.report import progress, write_json
-
     board = parse_board(args.board)
     if not args.images.is_dir():
         raise UserError(f"--images {args.images} is not a directory")

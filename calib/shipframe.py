@@ -6,7 +6,8 @@ A `ShipFrame` is what a bundle carries to say how its positions relate to the ve
 - CAD -> metres: the paper's labels were clicked on the ship's CAD drawings and converted at a
   ratio of 80 drawing units to 1 metre. Here metres = (cad - cad_origin) / cad_units_per_metre,
   per deck drawing (deck-local metres); the deck's Y offset then gives ship-frame metres.
-- Ship frame <-> (deck, local x, y): ship = local + (0, deck.y_offset) (see `core/ship.py`).
+- Ship frame <-> (deck, local x, y): ship = local + (0, deck.y_offset) (`DeckTable.to_ship` and
+  `to_local` in core/ship.py).
 - Normalization: the paper's [-1, 1] scaling (`CoordNorm`), fitted on the map's positions.
 """
 from __future__ import annotations
@@ -43,20 +44,12 @@ class ShipFrame:
         local_xy = np.asarray(local_xy, dtype=np.float64)
         return local_xy * self.cad_units_per_metre + np.asarray(self.cad_origin)
 
-    # -- deck-local metres <-> ship frame (deck Y offset applied) --------------------------
-    def to_ship(self, deck: str, local_xy) -> np.ndarray:
-        local_xy = np.asarray(local_xy, dtype=np.float64)
-        return local_xy + np.array([0.0, self.decks.by_name(deck).y_offset])
-
-    def to_local(self, deck: str, ship_xy) -> np.ndarray:
-        ship_xy = np.asarray(ship_xy, dtype=np.float64)
-        return ship_xy - np.array([0.0, self.decks.by_name(deck).y_offset])
-
+    # -- CAD drawing units <-> ship frame (deck-local metres <-> ship: DeckTable) ----------
     def cad_to_ship(self, deck: str, cad_xy) -> np.ndarray:
-        return self.to_ship(deck, self.cad_to_metres(cad_xy))
+        return self.decks.to_ship(deck, self.cad_to_metres(cad_xy))
 
     def ship_to_cad(self, deck: str, ship_xy) -> np.ndarray:
-        return self.metres_to_cad(self.to_local(deck, ship_xy))
+        return self.metres_to_cad(self.decks.to_local(deck, ship_xy))
 
     def locate(self, ship_xy) -> tuple[str, np.ndarray]:
         """Ship-frame position -> (deck, local xy): the deck whose Y offset is nearest. The
@@ -64,7 +57,7 @@ class ShipFrame:
         |y| stays under half the spacing of the offsets (25 m for the XHZ table)."""
         ship_xy = np.asarray(ship_xy, dtype=np.float64)
         deck = min(self.decks.decks, key=lambda d: abs(float(ship_xy[1]) - d.y_offset))
-        return deck.name, self.to_local(deck.name, ship_xy)
+        return deck.name, self.decks.to_local(deck.name, ship_xy)
 
     # -- the paper's [-1, 1] normalization -------------------------------------------------
     def fit_norm(self, ship_xy) -> "ShipFrame":

@@ -5,7 +5,7 @@ dataset (L0 -75, L1 -25, L2 +25, L3 +75), so decks that overlap in plan view sta
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -44,12 +44,18 @@ class DeckTable:
     def names(self) -> list[str]:
         return [d.name for d in self.decks]
 
-    def to_local(self, deck: str, x: float, y: float) -> tuple[float, float]:
-        """Ship-frame position (offset applied) -> deck-local (x, y)."""
-        return x, y - self.by_name(deck).y_offset
+    def to_ship(self, deck: str, local_xy) -> np.ndarray:
+        """Deck-local position(s) [..., 2] (one (x, y) or an array of them) -> ship frame: the
+        deck's Y offset added, x as it is."""
+        xy = np.array(local_xy, np.float64)
+        xy[..., 1] += self.by_name(deck).y_offset
+        return xy
 
-    def to_ship(self, deck: str, x_local: float, y_local: float) -> tuple[float, float]:
-        return x_local, y_local + self.by_name(deck).y_offset
+    def to_local(self, deck: str, ship_xy) -> np.ndarray:
+        """Ship-frame position(s) [..., 2] (offset applied) -> deck-local."""
+        xy = np.array(ship_xy, np.float64)
+        xy[..., 1] -= self.by_name(deck).y_offset
+        return xy
 
     def to_dict(self) -> list[dict]:
         return [{"name": d.name, "index": d.index, "y_offset": d.y_offset, "scenes": list(d.scenes)}

@@ -19,50 +19,21 @@ import logging
 import threading
 import time
 
-from proteus_edge.core.errors import UserError
+import serial
+
+from proteus_edge.firmware_bridge import protocol
+from proteus_edge.firmware_bridge.link import parse_serial_url
 
 log = logging.getLogger("proteus_edge.edge.serial_out")
-
-DEFAULT_BAUD = 115200
-
-
-def parse_serial_url(url: str) -> tuple[str, int]:
-    """'PORT@BAUD' -> (port, baud); URLs with '://' pass through (baud default)."""
-    url = url.strip()
-    if not url:
-        raise UserError("--serial is empty: give e.g. /dev/ttyUSB0@115200 or loop://")
-    if "://" in url:
-        return url, DEFAULT_BAUD
-    port, _, baud = url.partition("@")
-    if not baud:
-        return port, DEFAULT_BAUD
-    try:
-        value = int(baud)
-    except ValueError:
-        raise UserError(f"--serial {url}: baud rate {baud!r} is not a number "
-                        "(e.g. /dev/ttyUSB0@115200)") from None
-    if value <= 0:
-        raise UserError(f"--serial {url}: baud rate must be positive")
-    return port, value
-
-
-def _protocol():
-    try:
-        from proteus_edge.firmware_bridge import protocol
-    except ImportError as exc:  # pragma: no cover - the bridge ships with proteus-edge
-        raise UserError(f"--serial needs proteus_edge.firmware_bridge.protocol ({exc})") from None
-    return protocol
 
 
 class SerialFeed:
     def __init__(self, url: str, queue_frames: int = 32, heartbeat_s: float = 1.0,
                  reopen_s: float = 0.5, write_timeout_s: float = 0.2,
                  software_version: str = "", bundle_version: str = "", on_link_change=None):
-        import serial  # noqa: F401 - fail early with the clear message below if missing
-
         self.url = url
         self.port_name, self.baud = parse_serial_url(url)
-        self.protocol = _protocol()
+        self.protocol = protocol
         self.encoder = self.protocol.Encoder()
         self.heartbeat_s = heartbeat_s
         self.reopen_s = reopen_s
@@ -151,8 +122,6 @@ class SerialFeed:
                 log.exception("link-state callback failed")
 
     def _open(self) -> bool:
-        import serial
-
         try:
             if "://" in self.port_name:
                 port = serial.serial_for_url(self.port_name, baudrate=self.baud, timeout=0,
@@ -180,8 +149,6 @@ class SerialFeed:
         self._set_link(state, reason)
 
     def _write(self, frame: bytes) -> bool:
-        import serial
-
         try:
             written = self._port.write(frame)
             if written is not None and written != len(frame):
@@ -201,8 +168,6 @@ class SerialFeed:
         return True
 
     def _read_commands(self) -> None:
-        import serial
-
         try:
             waiting = self._port.in_waiting
             data = self._port.read(waiting) if waiting else b""

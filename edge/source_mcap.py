@@ -8,8 +8,14 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from typing import Iterator
+
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory
 
 from proteus_edge.core import topics
 from proteus_edge.edge.sources import Frame, FrameSource, GroundTruth, decode_image
@@ -25,9 +31,6 @@ def iter_messages(path, validate_crcs: bool = True, on_truncation=None):
     """(channel, schema, message) for every message of `path`, in file order, through unfinished
     or truncated files: at the first damaged or missing byte it calls `on_truncation(reason)`
     and stops."""
-    from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
-
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     with open(path, "rb") as fh:
@@ -64,8 +67,6 @@ class McapSource(FrameSource):
     def expected_frames(self) -> int | None:
         """Image messages per the summary; None for an unfinished file (no summary)."""
         try:
-            from mcap.reader import make_reader
-
             with open(self.path, "rb") as fh:
                 summary = make_reader(fh).get_summary()
             if summary is None or summary.statistics is None:
@@ -88,13 +89,16 @@ class McapSource(FrameSource):
                     "complete record", self.path, reason)
 
     def _frames(self) -> Iterator[Frame]:
-        from mcap_protobuf.decoder import DecoderFactory
-
         factory = DecoderFactory()
         decoders: dict[int, object] = {}
         gt_pose: dict[int, tuple[float, float]] = {}
         gt_info: dict[int, dict] = {}
         pending: tuple | None = None    # the last image, waiting for its ground truth
+
+        def decoder(channel, schema):
+            if channel.id not in decoders:
+                decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
+            return decoders[channel.id]
 
         def finish(p) -> Frame | None:
             t_ns, data, kind, topic, log_seq = p
@@ -124,12 +128,9 @@ class McapSource(FrameSource):
                 return
             schema_name = schema.name if schema is not None else ""
             if schema_name == IMAGE_SCHEMA and (self.topic is None or channel.topic == self.topic):
-                decoder = decoders.get(channel.id)
-                if decoder is None:
-                    decoder = decoders[channel.id] = factory.decoder_for(
-                        channel.message_encoding, schema)
+                decode = decoder(channel, schema)
                 try:
-                    msg = decoder(message.data)
+                    msg = decode(message.data)
                 except Exception as exc:  # a damaged protobuf is one bad frame, not a crash
                     self.failed(f"{channel.topic} @ {message.log_time}", f"bad message ({exc})")
                     continue
@@ -142,12 +143,9 @@ class McapSource(FrameSource):
                 pending = (message.log_time, msg.data, kind, channel.topic, count)
                 count += 1
             elif channel.topic == topics.GROUND_TRUTH_POSE and schema_name in POSE_SCHEMAS:
-                decoder = decoders.get(channel.id)
-                if decoder is None:
-                    decoder = decoders[channel.id] = factory.decoder_for(
-                        channel.message_encoding, schema)
+                decode = decoder(channel, schema)
                 try:
-                    msg = decoder(message.data)
+                    msg = decode(message.data)
                     pose = msg.pose if schema_name == "foxglove.PoseInFrame" else msg
                     gt_pose[message.log_time] = (pose.position.x, pose.position.y)
                 except Exception:
@@ -166,8 +164,6 @@ class McapSource(FrameSource):
 
 
 def create(spec: str, speed=1.0, min_pano_width=None) -> McapSource:
-    import os
-
     if not os.path.isfile(spec):
         raise UserError(f"--source {spec}: no such MCAP file")
     with open(spec, "rb") as fh:

@@ -5,6 +5,8 @@ listen` uses it from the controller's side.
 """
 from __future__ import annotations
 
+import serial
+
 from proteus_edge.core.errors import UserError
 from proteus_edge.firmware_bridge.protocol import Encoder, Message, StreamDecoder
 
@@ -12,19 +14,29 @@ DEFAULT_BAUD = 115200
 
 
 def parse_serial_url(url: str, baud: int | None = None) -> tuple[str, int]:
-    """'/dev/ttyUSB0@115200' -> ('/dev/ttyUSB0', 115200). A @baud suffix wins over `baud`."""
+    """'/dev/ttyUSB0@115200' -> ('/dev/ttyUSB0', 115200): a device path or a pyserial URL
+    (loop://, socket://host:port, ...) with an optional @BAUD suffix, which wins over `baud`
+    (default DEFAULT_BAUD). A suffix that is not a positive whole number is an error, not part
+    of the port's name."""
+    url = url.strip()
     head, sep, tail = url.rpartition("@")
-    if sep and tail.isdigit():
-        url, baud = head, int(tail)
+    if sep:
+        try:
+            baud = int(tail)
+        except ValueError:
+            raise UserError(f"serial URL {url!r}: baud rate {tail!r} is not a number "
+                            "(e.g. /dev/ttyUSB0@115200)") from None
+        url = head
     if not url:
         raise UserError("empty serial URL: give e.g. /dev/ttyUSB0@115200, /dev/pts/3 or loop://")
-    return url, int(baud or DEFAULT_BAUD)
+    baud = DEFAULT_BAUD if baud is None else int(baud)
+    if baud <= 0:
+        raise UserError(f"serial URL {url!r}: baud rate must be positive, got {baud}")
+    return url, baud
 
 
 def open_serial(url: str, baud: int | None = None, timeout: float = 0.05):
     """Open a pyserial URL (a device path, loop://, socket://host:port, ...) non-blocking-ish."""
-    import serial
-
     port_url, baudrate = parse_serial_url(url, baud)
     try:
         return serial.serial_for_url(port_url, baudrate=baudrate, timeout=timeout,

@@ -1,6 +1,8 @@
 """`proteus-edge sim`: the synthetic vessel (see sim/generate.py)."""
 from __future__ import annotations
 
+from proteus_edge.core.errors import UserError
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -18,12 +20,11 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
-    from proteus_edge.core.errors import UserError
     from proteus_edge.sim import difficulty, generate
 
     if args.workers < 1:
         raise UserError("--workers must be at least 1")
-    size = generate.parse_size(args.size)
+    size = generate.parse_pano_size(args.size)
     try:
         report = generate.main(args.preset, args.seed, args.out, size=size, workers=args.workers,
                                json_path=args.json)

@@ -12,16 +12,28 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing as mp
 import os
 import shutil
 import time
-from dataclasses import asdict
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from proteus_edge import __version__
+from proteus_edge.calib.equirect import six_views
 from proteus_edge.core.allocator import keep_freed_memory
+from proteus_edge.core.args import parse_size
+from proteus_edge.core.errors import UserError
+from proteus_edge.core.report import progress, write_json
 from proteus_edge.core.ship import XHZ_DECKS
+from proteus_edge.core.xhz import frame_filename
+from proteus_edge.sim import camera, difficulty, floorplan, presets
+from proteus_edge.sim.render import RenderScene, render_pano
+from proteus_edge.sim.runs import make_runs
+from proteus_edge.sim.vessel import Vessel, VesselParams
+from proteus_edge.sim.writer import McapRunWriter, XHZRunWriter
 
 OUTPUTS = ("vessel.json", "survey", "runs", "recordings", "floorplans", "report.json", "DONE")
 XHZ_JPEG_QUALITY = 92
@@ -30,8 +42,6 @@ CROP_HFOV = 120.0
 
 def generator_version() -> str:
     """Package version + a hash of the simulator's source: any code change invalidates caches."""
-    from proteus_edge import __version__
-
     h = hashlib.sha256()
     for p in sorted(Path(__file__).parent.glob("*.py")):
         h.update(p.name.encode())
@@ -39,15 +49,11 @@ def generator_version() -> str:
     return f"{__version__}+sim.{h.hexdigest()[:12]}"
 
 
-def parse_size(text: str | None) -> tuple[int, int] | None:
-    from proteus_edge.core.errors import UserError
-
+def parse_pano_size(text: str | None) -> tuple[int, int] | None:
+    """--size WIDTHxHEIGHT of the survey panoramas (None: the preset's)."""
     if not text:
         return None
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise UserError(f"--size {text!r}: expected WIDTHxHEIGHT, e.g. 2048x1024") from None
+    w, h = parse_size(text)
     if w != 2 * h or w < 64 or w > 8192:
         raise UserError(f"--size {text}: an equirectangular panorama is twice as wide as high "
                         f"(64..8192 wide), e.g. 1024x512")
@@ -60,8 +66,6 @@ _W: dict = {}
 
 def _worker_init(seed: int, vessel_params: dict, runs: list[dict], crop_size: int,
                  xhz_size: tuple[int, int]) -> None:
-    from proteus_edge.sim.vessel import Vessel, VesselParams
-
     _W.clear()
     _W["vessel"] = Vessel(seed, VesselParams(**vessel_params))
     _W["runs"] = runs
@@ -79,8 +83,6 @@ def _pool_init(*args) -> None:
 
 
 def _scene_for_run(ri: int):
-    from proteus_edge.sim.render import RenderScene
-
     if ri not in _W["scenes"]:
         run = _W["runs"][ri]
         v = _W["vessel"]
@@ -91,13 +93,6 @@ def _scene_for_run(ri: int):
 
 def _render_task(task: tuple) -> tuple:
     """Render one frame: camera image -> MCAP JPEG bytes, XHZ pano + six crops on disk."""
-    import cv2
-
-    from proteus_edge.calib.equirect import six_views
-    from proteus_edge.sim import camera
-    from proteus_edge.sim.render import render_pano
-    from proteus_edge.core.xhz import frame_filename
-
     ri, frame, scene_id, x, y, z, heading, speed, yaw_rate, xhz_root = task
     run = _W["runs"][ri]
     t0, c0 = time.perf_counter(), time.process_time()
@@ -146,12 +141,6 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
          overrides: dict | None = None) -> dict:
     """Generate (or find complete) the output of `preset`; `overrides` replaces preset keys
     (experiments; recorded in the DONE marker like everything else)."""
-    from proteus_edge.core.report import progress, write_json
-    from proteus_edge.sim import difficulty, floorplan, presets
-    from proteus_edge.sim.runs import make_runs
-    from proteus_edge.sim.vessel import Vessel, VesselParams
-    from proteus_edge.sim.writer import McapRunWriter, XHZRunWriter
-
     cfg = presets.get(preset)
     cfg.update(overrides or {})
     if size is not None:
@@ -238,8 +227,6 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
         _worker_init(*init_args)
         consume(bar(_render_task(t) for t in tasks))
     else:
-        import multiprocessing as mp
-
         # forkserver, not fork: a forked worker inherits every lock as it was but only the
         # forking thread, so a lock another thread held (torch's or ONNX Runtime's pools, as in
         # the test suite) stays held and the worker hangs for good (seen once in CI). The
@@ -306,7 +293,7 @@ def label_fields(run, p) -> dict:
     """The labels.csv row (and MCAP ground truth) of pose `p` of `run`: ship-frame x, y with the
     deck offset applied, capture time in ms, camera height above the walker's feet (the deck
     floor, or the stair step on the stairs)."""
-    x, y = XHZ_DECKS.to_ship(p.deck, p.x, p.y)
+    x, y = (float(v) for v in XHZ_DECKS.to_ship(p.deck, (p.x, p.y)))
     return {"scene_id": p.scene, "frame": p.frame, "x": x, "y": y,
             "timestamp_ms": run.start_ms + int(round(p.t_s * 1000)), "deck": p.deck,
             "heading_deg": p.heading_deg, "cam_z": p.z_cam - p.z_foot, "run": run.name}

@@ -55,12 +55,15 @@ def test_degenerate_normalization():
 @given(deck_names, st.tuples(coord, st.floats(-24.9, 24.9)))
 def test_ship_local_round_trip_and_locate(deck, local):
     frame = ShipFrame()
-    ship = frame.to_ship(deck, local)
+    ship = XHZ_DECKS.to_ship(deck, local)
+    assert ship[0] == local[0]
     assert ship[1] == pytest.approx(local[1] + XHZ_DECKS.by_name(deck).y_offset)
-    np.testing.assert_allclose(frame.to_local(deck, ship), local, atol=1e-9)
-    # the deck table's scalar functions agree with the vectorized ones
-    assert XHZ_DECKS.to_ship(deck, *local) == pytest.approx(tuple(ship))
-    assert XHZ_DECKS.to_local(deck, *ship) == pytest.approx(local, abs=1e-9)
+    np.testing.assert_allclose(XHZ_DECKS.to_local(deck, ship), local, atol=1e-9)
+    # one position or an array of them alike
+    many = np.array([local, (local[0] + 1.0, -local[1])])
+    np.testing.assert_allclose(XHZ_DECKS.to_ship(deck, many)[0], ship)
+    np.testing.assert_allclose(XHZ_DECKS.to_local(deck, XHZ_DECKS.to_ship(deck, many)), many,
+                               atol=1e-9)
     found, back = frame.locate(ship)
     assert found == deck
     np.testing.assert_allclose(back, local, atol=1e-9)

@@ -3,6 +3,11 @@ Foxglove protobuf schemas, in the layout sim/ records (`/camera/pano`, `/ground_
 from __future__ import annotations
 
 import json
+import os
+import select
+import threading
+import time
+import tty
 from pathlib import Path
 
 import cv2
@@ -12,7 +17,45 @@ from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
+from proteus_edge.firmware_bridge import protocol
+
 T0_NS = 1_700_000_000_000_000_000
+
+
+class PtyReader:
+    """The far end of a serial cable: a pseudo-terminal whose tty (`path`) the program under
+    test writes to, while a thread decodes the protocol frames into `received`. Used as a
+    context manager; on a clean exit it waits for the frames still in flight."""
+
+    def __init__(self):
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._master)
+        tty.setraw(self._slave)
+        self.path = os.ttyname(self._slave)
+        self.received: list = []
+        self.decoder = protocol.StreamDecoder()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            if select.select([self._master], [], [], 0.05)[0]:
+                try:
+                    self.received.extend(self.decoder.feed(os.read(self._master, 4096)))
+                except OSError:
+                    return
+
+    def __enter__(self) -> "PtyReader":
+        self._thread.start()
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            time.sleep(0.3)
+        self._stop.set()
+        self._thread.join(2)
+        os.close(self._master)
+        os.close(self._slave)
 
 
 def pano_image(i: int, width: int = 512, height: int = 256) -> np.ndarray:

@@ -4,18 +4,16 @@ from __future__ import annotations
 
 import json
 import os
-import select
 import signal
 import subprocess
 import sys
 import threading
 import time
-import tty
 
 import pytest
 from mcap.reader import make_reader
 
-from edge_testkit import build_bundle, pano_image, truth_xy, write_recording
+from edge_testkit import PtyReader, build_bundle, pano_image, truth_xy, write_recording
 from proteus_edge.core import topics
 from proteus_edge.firmware_bridge import protocol
 
@@ -106,34 +104,12 @@ def test_a_camera_gap_is_counted_and_the_run_goes_on(scene, tmp_path):
 
 def test_serial_feed_gets_one_pose_per_processed_frame(scene, tmp_path):
     rec, bundle = scene
-    master, slave = os.openpty()
-    tty.setraw(master)
-    tty.setraw(slave)
-    received, stop = [], threading.Event()
-    decoder = protocol.StreamDecoder()
-
-    def reader():
-        while not stop.is_set():
-            r, _, _ = select.select([master], [], [], 0.05)
-            if r:
-                try:
-                    received.extend(decoder.feed(os.read(master, 4096)))
-                except OSError:
-                    return
-
-    thread = threading.Thread(target=reader, daemon=True)
-    thread.start()
     log = tmp_path / "serial.mcap"
-    try:
+    with PtyReader() as far_end:
         result = _run(["--bundle", str(bundle), "--source", str(rec), "--speed", "max",
-                       "--log", str(log), "--serial", os.ttyname(slave)])
-        time.sleep(0.3)
-    finally:
-        stop.set()
-        thread.join(2)
-        os.close(master)
-        os.close(slave)
+                       "--log", str(log), "--serial", far_end.path])
     assert result.returncode == 0, result.stderr
+    received = far_end.received
     poses = [m for m in received if isinstance(m, protocol.Pose)]
     assert any(isinstance(m, protocol.Heartbeat) for m in received)
     status = [json.loads(m.data) for t, m in _messages(log) if t == topics.EST_STATUS]

@@ -9,7 +9,7 @@ import tty
 
 import pytest
 
-from proteus_edge.edge.serial_out import SerialFeed, parse_serial_url
+from proteus_edge.edge.serial_out import SerialFeed
 from proteus_edge.core.errors import UserError
 from proteus_edge.firmware_bridge import protocol
 
@@ -43,12 +43,16 @@ def _wait(cond, seconds: float) -> bool:
     return cond()
 
 
-def test_parse_serial_url():
-    assert parse_serial_url("/dev/ttyUSB0@115200") == ("/dev/ttyUSB0", 115200)
-    assert parse_serial_url("/dev/ttyUSB0") == ("/dev/ttyUSB0", 115200)
-    assert parse_serial_url("loop://") == ("loop://", 115200)
+def test_serial_feed_takes_port_and_baud_from_its_url():
+    """The --serial value is parsed by firmware_bridge.link.parse_serial_url (tested there);
+    a bad baud is refused before any port is opened."""
+    feed = SerialFeed("loop://@57600")
+    try:
+        assert (feed.port_name, feed.baud) == ("loop://", 57600)
+    finally:
+        feed.close(flush_s=0.0)
     with pytest.raises(UserError, match="not a number"):
-        parse_serial_url("/dev/ttyUSB0@fast")
+        SerialFeed("/dev/ttyUSB0@fast")
 
 
 def test_poses_arrive_in_order_over_a_pty_with_heartbeats():

@@ -6,18 +6,14 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
-import select
 import subprocess
 import sys
-import threading
-import time
-import tty
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
 
-from edge_testkit import build_bundle
+from edge_testkit import PtyReader, build_bundle
 from proteus_edge.core import topics
 from proteus_edge.firmware_bridge import protocol
 
@@ -47,45 +43,23 @@ def tiny(tmp_path_factory):
 
 def test_tiny_vessel_replay_through_a_pty(tiny, tmp_path):
     out, bundle = tiny
-    master, slave = os.openpty()
-    tty.setraw(master)
-    tty.setraw(slave)
-    received, stop = [], threading.Event()
-    decoder = protocol.StreamDecoder()
-
-    def reader():
-        while not stop.is_set():
-            if select.select([master], [], [], 0.05)[0]:
-                try:
-                    received.extend(decoder.feed(os.read(master, 4096)))
-                except OSError:
-                    return
-
-    thread = threading.Thread(target=reader, daemon=True)
-    thread.start()
     log, report = tmp_path / "run.mcap", tmp_path / "run.json"
-    try:
+    with PtyReader() as far_end:
         result = subprocess.run(
             [sys.executable, "-m", "proteus_edge", "run", "--bundle", str(bundle), "--source",
              str(out / "recordings" / "inspect_01.mcap"), "--speed", "max", "--serial",
-             os.ttyname(slave), "--log", str(log), "--json", str(report)],
+             far_end.path, "--log", str(log), "--json", str(report)],
             capture_output=True, text=True, timeout=300,
             env=dict(os.environ, PROTEUS_NO_PROGRESS="1"))
-        time.sleep(0.3)
-    finally:
-        stop.set()
-        thread.join(2)
-        os.close(master)
-        os.close(slave)
     assert result.returncode == 0, result.stderr
     r = json.loads(report.read_text())
     with open(log, "rb") as fh:
         msgs = [(c.topic, json.loads(m.data) if c.message_encoding == "json" else None)
                 for _, c, m in make_reader(fh, validate_crcs=True).iter_messages()]
     status = [d for t, d in msgs if t == topics.EST_STATUS]
-    poses = [m for m in received if isinstance(m, protocol.Pose)]
+    poses = [m for m in far_end.received if isinstance(m, protocol.Pose)]
     assert r["processed"] == len(status) == len(poses) > 20
-    assert decoder.crc_errors == 0
+    assert far_end.decoder.crc_errors == 0
     decks = {d["name"]: d["index"] for d in json.loads((bundle / "manifest.json").read_text())["decks"]}
     for pose, s in zip(poses, status):
         assert pose.deck == decks[s["deck"]]

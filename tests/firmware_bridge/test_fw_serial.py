@@ -65,12 +65,21 @@ def pty_pair():
 
 
 def test_parse_serial_url():
+    """The listener's --serial/--baud and the edge's --serial (edge/serial_out.py) alike."""
     assert parse_serial_url("/dev/ttyUSB0@9600") == ("/dev/ttyUSB0", 9600)
+    assert parse_serial_url(" /dev/ttyUSB0@115200 ") == ("/dev/ttyUSB0", 115200)
     assert parse_serial_url("/dev/pts/3") == ("/dev/pts/3", 115200)
+    assert parse_serial_url("loop://") == ("loop://", 115200)
     assert parse_serial_url("loop://", 57600) == ("loop://", 57600)
+    assert parse_serial_url("/dev/ttyACM0@9600", 57600) == ("/dev/ttyACM0", 9600)  # suffix wins
     assert parse_serial_url("socket://localhost:7777@19200") == ("socket://localhost:7777", 19200)
-    with pytest.raises(UserError):
-        parse_serial_url("@9600")
+    for bad, message in (("@9600", "empty serial URL"), ("", "empty serial URL"),
+                         ("/dev/ttyUSB0@fast", "not a number"), ("/dev/ttyUSB0@", "not a number"),
+                         ("/dev/ttyUSB0@0", "must be positive"), ("/dev/ttyUSB0@-5", "positive")):
+        with pytest.raises(UserError, match=message):
+            parse_serial_url(bad)
+    with pytest.raises(UserError, match="must be positive"):
+        parse_serial_url("/dev/ttyUSB0", 0)
     with pytest.raises(UserError):
         open_serial("/dev/does-not-exist@9600")
 

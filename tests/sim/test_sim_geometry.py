@@ -73,7 +73,7 @@ def test_stored_panorama_is_reproduced_from_its_labels(tiny_sim, tmp_path):
     # a frame on the flat deck (the first ones are on the stairs up from L1)
     row = rows[len(rows) // 2]
     deck = XHZ_DECKS.by_name(row["deck"])
-    x, y = XHZ_DECKS.to_local(deck.name, float(row["x"]), float(row["y"]))
+    x, y = XHZ_DECKS.to_local(deck.name, (float(row["x"]), float(row["y"])))
     z = float(row["cam_z"]) + LEVEL_Z[deck.name]
     frame, heading = int(row["frame"]), float(row["heading_deg"])
     stored = cv2.imread(str(out / "survey" / "008" / "pano" / row["image"])).astype(int)

@@ -22,9 +22,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
+import cv2
 import numpy as np
+import yaml
 
 from proteus_edge.calib.equirect import CropSpec, body_from_camera
+from proteus_edge.calib.shipframe import ShipFrame
 from proteus_edge.core.errors import UserError
 
 MODELS = ("pinhole", "fisheye")
@@ -186,8 +189,6 @@ def _number_array(value, bad, name) -> np.ndarray:
 
 
 def save_calib(path, camera: CameraModel, ship_frame=None) -> Path:
-    import yaml
-
     path = Path(path)
     doc = {"format": CALIB_FORMAT, "camera": camera.to_dict()}
     if ship_frame is not None:
@@ -202,10 +203,6 @@ def save_calib(path, camera: CameraModel, ship_frame=None) -> Path:
 
 def load_calib(path):
     """calib.yaml -> (CameraModel, ShipFrame or None); a malformed file is one clear UserError."""
-    import yaml
-
-    from proteus_edge.calib.shipframe import ShipFrame
-
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: calibration file does not exist (make one with "
@@ -249,8 +246,6 @@ class CameraCrop:
         return float(self.valid.mean())
 
     def apply(self, image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        import cv2
-
         if (image.shape[1], image.shape[0]) != self.source_size:
             raise UserError(f"camera image is {image.shape[1]}x{image.shape[0]} but the "
                             f"calibration is for {self.source_size[0]}x{self.source_size[1]}")
@@ -263,8 +258,6 @@ def undistort_to_crop(camera: CameraModel, spec: CropSpec) -> CameraCrop:
     and elevation — normally the map's: level, 120 deg). The result looks along the camera's
     mount yaw, so its azimuth is `camera.mount_yaw_deg` (spec.yaw_deg is replaced); a pitched
     camera is levelled to spec.pitch_deg. Crop pixels the camera does not see are black."""
-    import cv2
-
     out = CropSpec(float(camera.mount_yaw_deg), spec.pitch_deg, spec.hfov_deg, spec.width,
                    spec.height)
     mount = body_from_camera(camera.mount_yaw_deg, camera.mount_pitch_deg or 0.0)
@@ -298,8 +291,6 @@ def board_points(board: tuple[int, int], square_m: float) -> np.ndarray:
 
 def find_board(image: np.ndarray, board: tuple[int, int]) -> np.ndarray | None:
     """Sub-pixel inner corners [N, 2] of a cols x rows board, or None."""
-    import cv2
-
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
     found, corners = cv2.findChessboardCorners(gray, board, flags=flags)
@@ -333,8 +324,6 @@ class CalibrationResult:
 
 
 def _read(item, index):
-    import cv2
-
     if isinstance(item, np.ndarray):
         return f"image {index}", item
     path = Path(item)
@@ -347,8 +336,6 @@ def _read(item, index):
 def calibrate(images: Iterable, board: tuple[int, int], square_m: float, model: str = "pinhole",
               mount_yaw_deg: float = 0.0, mount_pitch_deg: float | None = None) -> CalibrationResult:
     """Calibrate from checkerboard images (arrays or paths), OpenCV's pinhole or fisheye model."""
-    import cv2
-
     if model not in MODELS:
         raise UserError(f"model must be one of {', '.join(MODELS)}, got {model!r}")
     if not (square_m > 0 and math.isfinite(square_m)):
@@ -403,8 +390,6 @@ def calibrate(images: Iterable, board: tuple[int, int], square_m: float, model: 
 
 
 def _fisheye_calibrate(obj, corners, size):
-    import cv2
-
     objs = [obj.reshape(-1, 1, 3)] * len(corners)
     imgs = [c.reshape(-1, 1, 2) for c in corners]
     criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-9)

@@ -17,6 +17,7 @@ import functools
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 SIX_YAWS = (0, 60, 120, 180, 240, 300)
@@ -105,8 +106,6 @@ class CropSpec:
 def crop_maps(spec: CropSpec, pano_width: int, pano_height: int) -> tuple[np.ndarray, np.ndarray]:
     """cv2.remap tables (fixed-point, fast) for `spec` from a pano of the given size; cached
     so the per-frame path only runs cv2.remap."""
-    import cv2
-
     u, v = ray_to_pano_pixel(spec.camera_rays(), pano_width, pano_height)
     u = np.mod(u + 0.5, pano_width) - 0.5          # wrap across the seam
     # BORDER_WRAP is right across the azimuth seam but wrong at the poles (it would blend the
@@ -117,8 +116,6 @@ def crop_maps(spec: CropSpec, pano_width: int, pano_height: int) -> tuple[np.nda
 
 def crop(pano: np.ndarray, spec: CropSpec) -> np.ndarray:
     """Cut the perspective view `spec` out of an equirectangular panorama."""
-    import cv2
-
     h, w = pano.shape[:2]
     map1, map2 = crop_maps(spec, w, h)
     return cv2.remap(pano, map1, map2, interpolation=cv2.INTER_LINEAR,

@@ -25,6 +25,13 @@ import threading
 import time
 from pathlib import Path
 
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+
 from proteus_edge.core import topics
 from proteus_edge.core.errors import UserError
 
@@ -50,8 +57,6 @@ JSON_SCHEMAS = {
 
 
 def _schema_bytes(cls) -> bytes:
-    from mcap_protobuf.schema import build_file_descriptor_set
-
     return build_file_descriptor_set(cls).SerializeToString()
 
 
@@ -68,10 +73,6 @@ class McapLog:
 
     def __init__(self, path: str | os.PathLike, chunk_bytes: int = 256 * 1024,
                  chunk_seconds: float = 1.0, thumbnails: bool = False):
-        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-        from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
-        from mcap.writer import CompressionType, Writer
-
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
@@ -183,10 +184,6 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
     """Rewrite an unfinished (or truncated) log into a complete one: every message of every
     complete, CRC-valid chunk, with its schemas and channels, then summary and footer.
     Returns {"messages", "topics", "truncated", "reason"}."""
-    from mcap.records import Channel, Chunk, Message, Schema
-    from mcap.stream_reader import StreamReader, breakup_chunk
-    from mcap.writer import CompressionType, Writer
-
     src, dst = Path(src), Path(dst)
     if not src.is_file():
         raise UserError(f"{src} does not exist")

@@ -13,6 +13,7 @@ from typing import Iterator
 
 import numpy as np
 
+from proteus_edge.core.xhz import XHZDataset
 from proteus_edge.edge.sources import Frame, FrameSource, GroundTruth, decode_image
 from proteus_edge.core.errors import UserError
 
@@ -49,7 +50,6 @@ class FolderSource(FrameSource):
                 kind = "pano"  # a bare folder is taken as panoramas if 2:1, decided at decode
                 self.items.append((i * UNLABELLED_PERIOD_NS, p, kind, None, None))
             return
-        from proteus_edge.core.xhz import XHZDataset
 
         root, scene_ids = found
         dataset = XHZDataset.load(root, scenes=scene_ids, check_images=False)

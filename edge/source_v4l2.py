@@ -8,8 +8,11 @@ A camera that stops delivering is retried; a gap longer than a second is counted
 from __future__ import annotations
 
 import logging
+import os
 import time
 from typing import Iterator
+
+import cv2
 
 from proteus_edge.edge.sources import Frame, FrameSource
 from proteus_edge.core.errors import UserError
@@ -30,7 +33,6 @@ class VideoSource(FrameSource):
 
     def __init__(self, spec: str, device: str, live: bool, **kwargs):
         super().__init__(spec, **kwargs)
-        import cv2
 
         self.device = device
         self.live = live
@@ -45,8 +47,6 @@ class VideoSource(FrameSource):
         self.fps = fps if fps and fps > 0 else 30.0
 
     def _frames(self) -> Iterator[Frame]:
-        import cv2
-
         index = 0
         last_ok = time.monotonic()
         in_gap = False
@@ -92,8 +92,6 @@ class VideoSource(FrameSource):
 
 
 def create(spec: str, speed=1.0, min_pano_width=None) -> VideoSource:
-    import os
-
     if spec.startswith("v4l2:"):
         device = spec[len("v4l2:"):] or "/dev/video0"
         if not os.path.exists(device):

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
+import cv2
 import numpy as np
 
 from proteus_edge.core.errors import UserError
@@ -169,7 +170,6 @@ _REDUCED_FLAGS = None
 def _reduced_flags() -> dict[int, int]:
     global _REDUCED_FLAGS
     if _REDUCED_FLAGS is None:
-        import cv2
         _REDUCED_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
                           4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
     return _REDUCED_FLAGS
@@ -223,8 +223,6 @@ def decode_image(data: bytes | np.ndarray, min_pano_width: int | None = None,
                  panorama: bool = True) -> tuple[np.ndarray | None, int]:
     """Decode JPEG/PNG bytes to BGR. Panoramas are decoded reduced when `min_pano_width` allows.
     Returns (image or None, reduction factor)."""
-    import cv2
-
     arr = data if isinstance(data, np.ndarray) else np.frombuffer(data, dtype=np.uint8)
     if arr.size == 0:
         return None, 1

@@ -2,8 +2,16 @@
 from __future__ import annotations
 
 import argparse
+import json
+import signal
+import sys
+import time
 
 from proteus_edge.core.errors import UserError
+from proteus_edge.core.report import write_json
+from proteus_edge.firmware_bridge.link import Link, open_serial, parse_serial_url
+from proteus_edge.firmware_bridge.protocol import (Ack, COUNTERS, DeckHint, Heartbeat, MsgType,
+                                                   Pose, ResetHistory, SetRate, message_to_dict)
 
 
 def register(subparsers) -> None:
@@ -32,8 +40,6 @@ def register(subparsers) -> None:
 
 def parse_command(text: str):
     """'reset' | 'deck-hint=L1' | 'deck-hint=none' | 'rate=5' -> a command message."""
-    from proteus_edge.firmware_bridge.protocol import DeckHint, ResetHistory, SetRate
-
     name, _, value = text.strip().partition("=")
     name = name.lower()
     if name in ("reset", "reset-history") and not value:
@@ -58,8 +64,6 @@ def parse_command(text: str):
 
 def format_message(msg, t: float) -> str:
     """One human-readable line per frame."""
-    from proteus_edge.firmware_bridge.protocol import Ack, Heartbeat, MsgType, Pose, ResetHistory
-
     head = f"#{msg.seq:5d} +{t:8.3f}s {msg.TYPE.name.lower():<13}"
     if isinstance(msg, ResetHistory):
         return head.rstrip()
@@ -88,21 +92,11 @@ def _stop_on_signals() -> None:
     """SIGINT and SIGTERM end listening with the report written. Installed explicitly because a
     process started in the background by a non-interactive shell inherits SIGINT *ignored*,
     and Python then never raises KeyboardInterrupt (found when `make test` ran under `&`)."""
-    import signal
-
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _interrupt)
 
 
 def listen_main(args: argparse.Namespace) -> int:
-    import json
-    import sys
-    import time
-
-    from proteus_edge.firmware_bridge.link import Link, open_serial, parse_serial_url
-    from proteus_edge.firmware_bridge.protocol import COUNTERS, Ack, Heartbeat, message_to_dict
-    from proteus_edge.core.report import write_json
-
     _stop_on_signals()
     if args.count is not None and args.count < 1:
         raise UserError("--count must be at least 1")

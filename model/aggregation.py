@@ -8,8 +8,9 @@ Everything here is plain tensor algebra that exports to ONNX opset 17.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+from proteus_edge.core.errors import UserError
 
 AGGREGATORS = ("gem", "netvlad")
 
@@ -102,5 +103,4 @@ def make_aggregator(name: str, channels: int, dim: int = 512) -> nn.Module:
         return GeM(channels, dim)
     if name == "netvlad":
         return NetVLAD(channels, dim)
-    from proteus_edge.core.errors import UserError
     raise UserError(f"unknown aggregator {name!r}; choose one of {', '.join(AGGREGATORS)}")

@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import timm
 import torch
 from torch import nn
 
@@ -100,8 +101,6 @@ def read_state_dict(path: str | Path) -> dict:
 def resolve_spec(name: str, input_size: int | None = None, timm_kwargs: dict | None = None,
                  kind: str | None = None) -> BackboneSpec:
     """A registry entry, or an ad-hoc spec for any other timm model name."""
-    import timm
-
     if name in BACKBONES:
         spec = BACKBONES[name]
     elif name in timm.list_models():
@@ -120,7 +119,6 @@ class Backbone(nn.Module):
 
     def __init__(self, spec: BackboneSpec, weights: str | Path | None = None, pretrained=True):
         super().__init__()
-        import timm
 
         self.spec = spec
         kwargs = dict(spec.timm_kwargs)

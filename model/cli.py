@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import argparse
 
+from proteus_edge.core.report import write_json
+from proteus_edge.core.views import SINGLE, parse_offsets
+
 
 def register(sub) -> None:
     p = sub.add_parser("train", help="train stage 1 (pre/tra) and stage 2 on an XHZ-layout dataset",
@@ -85,8 +88,6 @@ def register(sub) -> None:
 
 
 def _offsets(text: str) -> tuple[int, ...]:
-    from proteus_edge.core.views import parse_offsets
-
     try:
         return parse_offsets(text)
     except ValueError as exc:
@@ -124,9 +125,6 @@ def _train(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     from proteus_edge.model.evaluate import evaluate_many
-    from proteus_edge.core.report import write_json
-    from proteus_edge.core.views import SINGLE
-
     report = evaluate_many(args.data, args.models, args.protocol, args.cache,
                            SINGLE if args.single_view else None, args.split)
     print(report["markdown"])

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import functools
 
+import kornia.augmentation as K
+from kornia.geometry.transform import remap
 import numpy as np
 import torch
 
@@ -26,8 +28,6 @@ def crop_maps_float(spec: CropSpec, pano_width: int, pano_height: int) -> tuple[
 
 def crop_batch(panos: torch.Tensor, specs: list[CropSpec]) -> torch.Tensor:
     """panos [N, C, H, W] float, one CropSpec per panorama -> crops [N, C, h, w] (bilinear)."""
-    from kornia.geometry.transform import remap
-
     n, _, h, w = panos.shape
     padded = torch.cat([panos[..., -1:], panos, panos[..., :1]], dim=-1)   # wrap the seam
     maps = [crop_maps_float(s, w, h) for s in specs]
@@ -39,8 +39,6 @@ def crop_batch(panos: torch.Tensor, specs: list[CropSpec]) -> torch.Tensor:
 
 def augmenter(strength: float = 1.0, seed: int | None = None):
     """Training-time photometric + small geometric augmentation (kornia.augmentation)."""
-    import kornia.augmentation as K
-
     s = float(strength)
     return K.AugmentationSequential(
         K.ColorJitter(0.3 * s, 0.3 * s, 0.2 * s, 0.03 * s, p=0.9),

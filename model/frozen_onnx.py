@@ -20,8 +20,12 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import onnx
+import onnxruntime as ort
 import torch
 from torch import nn
+
+from proteus_edge.core.ort_session import session_options
 
 OPSET = 17
 
@@ -52,8 +56,6 @@ def frozen_digest(split) -> str:
 
 def export_frozen(split, size: int, path: Path) -> Path:
     """Export the frozen part (normalization included) with a dynamic batch axis."""
-    import onnx
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     module = FrozenWithNorm(split).eval()
@@ -70,10 +72,6 @@ def export_frozen(split, size: int, path: Path) -> Path:
 
 
 def ort_session(path: Path, threads: int | None = None):
-    import onnxruntime as ort
-
-    from proteus_edge.core.ort_session import session_options
-
     return ort.InferenceSession(str(path), session_options(threads or os.cpu_count() or 1),
                                 providers=["CPUExecutionProvider"])
 

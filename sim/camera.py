@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 
@@ -30,7 +31,6 @@ class SensorSettings:
 
 def _wrap_blur_h(img: np.ndarray, k: int) -> np.ndarray:
     """Horizontal box blur that wraps around the 360° seam."""
-    import cv2
     if k <= 1:
         return img
     pad = k
@@ -40,7 +40,6 @@ def _wrap_blur_h(img: np.ndarray, k: int) -> np.ndarray:
 
 
 def _bloom(img: np.ndarray, strength: float) -> np.ndarray:
-    import cv2
     h, w = img.shape[:2]
     bright = np.maximum(img - 1.0, 0.0)
     if strength <= 0 or not bright.any():
@@ -67,7 +66,6 @@ def _srgb(x: np.ndarray) -> np.ndarray:
 def expose(hdr: np.ndarray, s: SensorSettings, rng: np.random.Generator,
            yaw_rate_dps: float = 0.0, speed_mps: float = 0.0) -> np.ndarray:
     """Linear HDR [H, W, 3] RGB -> 8-bit BGR camera image."""
-    import cv2
     h, w = hdr.shape[:2]
     img = hdr.astype(np.float32, copy=True)
     # motion blur during the exposure
@@ -118,7 +116,6 @@ _TONE_LUT = (np.clip(_srgb(_filmic(np.arange(_LUT_SIZE) / _LUT_SCALE)), 0.0, 1.0
 
 
 def jpeg(img_bgr: np.ndarray, quality: int) -> bytes:
-    import cv2
     ok, buf = cv2.imencode(".jpg", img_bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise RuntimeError("JPEG encoding failed")

@@ -11,16 +11,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
+
+from proteus_edge.core.xhz import View, XHZDataset, YAWS, read_image
 
 THUMB = (16, 8)          # width, height
 POSITIVE_M = 0.5
 
 
 def thumbnail(path: Path) -> np.ndarray:
-    import cv2
-    from proteus_edge.core.xhz import read_image
-
     img = read_image(path, cv2.IMREAD_REDUCED_GRAYSCALE_4)
     t = cv2.resize(img, THUMB, interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
     t -= t.mean()
@@ -68,8 +68,6 @@ def _match(q_desc, q_views, db_desc, db_views, top_k: int = 5, exclude_self: boo
 
 
 def report(out: Path, inspection_runs: list[str] = ()) -> dict:
-    from proteus_edge.core.xhz import XHZDataset
-
     out = Path(out)
     survey = XHZDataset.load(out / "survey")
     q, db = survey.query_database("test")
@@ -78,7 +76,6 @@ def report(out: Path, inspection_runs: list[str] = ()) -> dict:
                             f"unit-norm, cosine", "positive_threshold_m": POSITIVE_M,
               "survey_test": _match(_describe(survey, q), q, db_desc, db)}
     if inspection_runs:
-        from proteus_edge.core.xhz import YAWS, View
         full_db = [View(f, yaw) for f in survey.frames() for yaw in YAWS]
         full_desc = _describe(survey, full_db)
         result["inspection_vs_survey"] = {}

@@ -4,14 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
+
+from proteus_edge.core.ship import XHZ_DECKS
+from proteus_edge.sim.vessel import HULL_HALF
 
 COLOURS = [(200, 60, 20), (20, 140, 230), (40, 170, 60), (160, 40, 180)]   # BGR per run
 
 
 def draw_deck(vessel, runs, level: str) -> np.ndarray:
-    import cv2
-
     g = vessel.grid
     li = g.levels.index(level)
     rooms = g.grid[li]
@@ -27,7 +29,6 @@ def draw_deck(vessel, runs, level: str) -> np.ndarray:
     def px(x, y):
         return int(round((x - g.x0) * scale)), int(round(rooms.shape[0] - 1 - (y - g.y0) * scale))
 
-    from proteus_edge.sim.vessel import HULL_HALF
     # hull outline on every deck; the open-deck areas of L2 (front deck) and L3 (bridge wing)
     open_x = {"L2": -vessel.Lo, "L3": -2.5}.get(level)
     if open_x is not None:
@@ -42,7 +43,6 @@ def draw_deck(vessel, runs, level: str) -> np.ndarray:
             cv2.circle(img, pts[0], 5, COLOURS[i % len(COLOURS)], -1)
     pad = np.full((60, img.shape[1], 3), 255, np.uint8)
     img = np.concatenate([pad, img])
-    from proteus_edge.core.ship import XHZ_DECKS
     scenes = "/".join(XHZ_DECKS.by_name(level).scenes)
     cv2.putText(img, f"{level} (scene {scenes})  1 m = {int(scale)} px, +x right, +y up",
                 (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
@@ -54,8 +54,6 @@ def draw_deck(vessel, runs, level: str) -> np.ndarray:
 
 
 def draw_all(vessel, runs, out_dir: Path) -> list[Path]:
-    import cv2
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import copy
 
+from proteus_edge.core.errors import UserError
+
 PRESETS: dict[str, dict] = {
     "tiny": {
         "vessel": {"modules": 4, "engine_length": 16.0, "open_deck_length": 7.0},
@@ -54,8 +56,6 @@ PRESETS: dict[str, dict] = {
 
 
 def get(name: str) -> dict:
-    from proteus_edge.core.errors import UserError
-
     if name not in PRESETS:
         raise UserError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
     cfg = copy.deepcopy(PRESETS[name])

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from proteus_edge.core.ship import XHZ_DECKS
 from proteus_edge.sim.vessel import CORRIDOR_HALF, LEVEL_Z, MODULE, Vessel
 
 FRAME_DT = 0.2          # 5 Hz
@@ -336,8 +337,6 @@ def walk(vessel: Vessel, wps: list[Waypoint], style: WalkStyle, rng: np.random.G
 def _assign_scenes(frames: list[Pose]) -> None:
     """Living decks file under their deck's scene; L0 frames under the loop segment they are
     on (frames on the stairs take the nearest L0 segment in time)."""
-    from proteus_edge.core.ship import XHZ_DECKS
-
     l0 = [i for i, f in enumerate(frames) if f.deck == "L0" and f.scene]
     for i, f in enumerate(frames):
         if f.deck != "L0":

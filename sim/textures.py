@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 # Texture kinds (a material's pattern).
@@ -260,20 +261,17 @@ def _canvas(w: int, h: int, bg) -> np.ndarray:
 
 
 def _text(img, text, org, scale, color, thick=2, font=None):
-    import cv2
     cv2.putText(img, text, org, font if font is not None else cv2.FONT_HERSHEY_SIMPLEX, scale,
                 tuple(int(c) for c in color[::-1]), thick, cv2.LINE_AA)
 
 
 def _centered(img, text, cy, scale, color, thick=2):
-    import cv2
     (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
     _text(img, text, ((img.shape[1] - tw) // 2, cy + th // 2), scale, color, thick)
 
 
 def room_plate(number: str) -> np.ndarray:
     """Engraved door plate with the room number (the number encodes the deck: 1xx, 2xx, 3xx)."""
-    import cv2
     img = _canvas(96, 48, (214, 196, 140))
     cv2.rectangle(img, (2, 2), (93, 45), (60, 60, 60), 2)
     _centered(img, number, 24, 1.05, (25, 25, 25), 2)
@@ -281,7 +279,6 @@ def room_plate(number: str) -> np.ndarray:
 
 
 def deck_sign(deck_number: int) -> np.ndarray:
-    import cv2
     img = _canvas(192, 96, (20, 60, 140))
     cv2.rectangle(img, (4, 4), (187, 91), (240, 240, 240), 3)
     _centered(img, f"DECK {deck_number}", 34, 1.25, (250, 250, 250), 3)
@@ -291,7 +288,6 @@ def deck_sign(deck_number: int) -> np.ndarray:
 
 def safety_plan(deck_number: int, seed: int) -> np.ndarray:
     """A fire & safety plan poster: red frame, a tiny floor plan, symbols, the deck in small print."""
-    import cv2
     rng = np.random.default_rng(seed)
     img = _canvas(120, 160, (245, 245, 238))
     cv2.rectangle(img, (2, 2), (117, 157), (30, 30, 200), 4)
@@ -308,7 +304,6 @@ def safety_plan(deck_number: int, seed: int) -> np.ndarray:
 
 
 def label_sign(text: str, bg=(250, 210, 40), fg=(20, 20, 20), w: int = 160, h: int = 48) -> np.ndarray:
-    import cv2
     img = _canvas(w, h, bg)
     cv2.rectangle(img, (2, 2), (w - 3, h - 3), fg, 2)
     scale = 0.9
@@ -319,7 +314,6 @@ def label_sign(text: str, bg=(250, 210, 40), fg=(20, 20, 20), w: int = 160, h: i
 
 
 def porthole(daylight: bool = True) -> np.ndarray:
-    import cv2
     img = _canvas(64, 64, (150, 150, 150))
     cv2.circle(img, (32, 32), 30, (90, 90, 95), -1)
     glass = (200, 225, 245) if daylight else (20, 25, 40)
@@ -330,7 +324,6 @@ def porthole(daylight: bool = True) -> np.ndarray:
 
 def hazard_stripes(w: int = 128, h: int = 32) -> np.ndarray:
     img = _canvas(w, h, (250, 200, 20))
-    import cv2
     for x in range(-h, w, 24):
         pts = np.array([[x, h], [x + 12, h], [x + 12 + h, 0], [x + h, 0]], np.int32)
         cv2.fillPoly(img, [pts], (20, 20, 20))

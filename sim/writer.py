@@ -8,6 +8,11 @@ import math
 import os
 from pathlib import Path
 
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import register_schema
+
 from proteus_edge.core import topics
 from proteus_edge.core.xhz import SceneWriter
 
@@ -41,11 +46,6 @@ class McapRunWriter:
     never leaves a file that looks complete."""
 
     def __init__(self, path: Path, run: str):
-        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-        from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
-        from mcap.writer import CompressionType, Writer
-        from mcap_protobuf.schema import register_schema
-
         self.path = Path(path)
         self.tmp = self.path.with_name(self.path.name + ".partial")
         self.path.parent.mkdir(parents=True, exist_ok=True)

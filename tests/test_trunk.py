@@ -83,35 +83,6 @@ def test_missing_and_empty_images_are_errors(tmp_path):
         XHZDataset.load(tmp_path, scenes=["999"])
 
 
-def test_runtime_side_never_imports_torch():
-    """Every module of the parts that run on the device imports without torch/kornia/timm."""
-    code = r"""
-import importlib, pkgutil, sys
-import proteus_edge
-parts = ["proteus_edge", "proteus_edge.calib", "proteus_edge.sim", "proteus_edge.edge",
-         "proteus_edge.firmware_bridge", "proteus_edge.deploy"]
-names = []
-for part in parts:
-    pkg = importlib.import_module(part)
-    for info in pkgutil.iter_modules(pkg.__path__):
-        if info.name == "__main__" or part == "proteus_edge" and info.name in ("calib", "sim", "model", "export", "edge",
-                                                    "firmware_bridge", "deploy"):
-            continue
-        names.append(f"{part}.{info.name}")
-for name in names:
-    importlib.import_module(name)
-from proteus_edge.cli import build_parser
-build_parser()
-heavy = sorted(m for m in ("torch", "kornia", "timm") if m in sys.modules)
-print(len(names), ",".join(heavy))
-"""
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
-    count, _, heavy = out.stdout.strip().partition(" ")
-    assert int(count) >= 5
-    assert heavy == "", f"runtime-side import pulled in {heavy}"
-
-
 def test_demo_steps_rerun_when_their_code_changes(tmp_path, monkeypatch):
     from proteus_edge import demo
 

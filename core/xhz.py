@@ -16,7 +16,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterable
 
 from proteus_edge.core.ship import XHZ_DECKS, DeckTable
 from proteus_edge.core.errors import UserError

@@ -37,20 +37,58 @@ def write_json(path: str | os.PathLike | None, data: dict) -> None:
     os.replace(tmp, path)
 
 
-def progress(items: Iterable[T], total: int | None = None, description: str = "") -> Iterator[T]:
-    """Iterate with a rich progress bar on stderr (plain, rate-limited lines when not a TTY)."""
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                               TimeElapsedColumn, TimeRemainingColumn)
-    from rich.console import Console
+class ProgressBar:
+    """A rich progress bar on stderr, the one every command shows:
 
+        with ProgressBar("encoding", total=n) as bar:
+            bar.advance()
+
+    `status=True` adds a column of free text (`bar.update(status=...)`). A stderr that is not a
+    terminal gets the final line only; PROTEUS_NO_PROGRESS=1 turns the bar off."""
+
+    def __init__(self, description: str = "", total: int | None = None, status: bool = False):
+        self.description, self.total, self.status = description, total, status
+        self._bar = self._task = None
+
+    def __enter__(self) -> "ProgressBar":
+        if os.environ.get("PROTEUS_NO_PROGRESS") == "1":
+            return self
+        # rich is imported here, not at the top: the part CLIs import this module for
+        # write_json, and `proteus-edge --help` should not pay for rich.
+        from rich.console import Console
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                   TimeElapsedColumn, TimeRemainingColumn)
+
+        columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn(), TimeRemainingColumn()]
+        if self.status:
+            columns.append(TextColumn("{task.fields[status]}"))
+        self._bar = Progress(*columns, console=Console(file=sys.stderr))
+        self._bar.start()
+        self._task = self._bar.add_task(self.description, total=self.total, status="")
+        return self
+
+    def advance(self, n: int = 1) -> None:
+        if self._bar is not None:
+            self._bar.advance(self._task, n)
+
+    def update(self, completed: int | None = None, status: str | None = None) -> None:
+        if self._bar is not None:
+            fields = {} if status is None else {"status": status}
+            self._bar.update(self._task, completed=completed, **fields)
+
+    def __exit__(self, *exc) -> bool:
+        if self._bar is not None:
+            self._bar.stop()
+        return False
+
+
+def progress(items: Iterable[T], total: int | None = None, description: str = "") -> Iterator[T]:
+    """Iterate with a ProgressBar; it advances when the next item is asked for (so a consumer's
+    work on an item counts before the bar moves)."""
     if total is None and hasattr(items, "__len__"):
         total = len(items)  # type: ignore[arg-type]
-    console = Console(file=sys.stderr)
-    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, console=console, transient=False,
-                  disable=os.environ.get("PROTEUS_NO_PROGRESS") == "1") as bar:
-        task = bar.add_task(description, total=total)
+    with ProgressBar(description, total) as bar:
         for item in items:
             yield item
-            bar.advance(task)
+            bar.advance()

@@ -1,4 +1,7 @@
-"""`proteus-edge flash`: install a bundle on a robot (local root or over SSH)."""
+"""`proteus-edge flash` (install a bundle on a robot, local root or over SSH) and `proteus-edge
+service` (the runtime as the systemd unit starts it). The handlers parse their options and call
+deploy.flash.flash/rollback, deploy.remote.flash_remote or deploy.service.serve, imported there
+so `--help` stays fast."""
 from __future__ import annotations
 
 import json
@@ -6,14 +9,19 @@ import sys
 from functools import partial
 from pathlib import Path
 
+from proteus_edge.core.errors import UserError
 from proteus_edge.core.report import write_json
+from proteus_edge.deploy import selftest
 
 
 def register(sub) -> None:
-    from proteus_edge.deploy import selftest, service
-
     selftest.register(sub)
-    service.register(sub)
+    s = sub.add_parser("service", help="run as the systemd service does (config.toml, log "
+                                       "rotation and retention)")
+    s.add_argument("--config", type=Path, default=Path("/etc/proteus-edge/config.toml"))
+    s.add_argument("--json", help="write the run report to PATH when the service stops")
+    s.set_defaults(func=run_service)
+
     p = sub.add_parser("flash", help="install a bundle atomically, verified, with rollback",
                        description="Install BUNDLE into <root>/opt/proteus-edge/releases/<id>, "
                                    "verify it, switch `current` atomically, run the health "
@@ -38,43 +46,49 @@ def register(sub) -> None:
     p.set_defaults(func=run_flash)
 
 
-def _emit(args, report: dict) -> None:
-    if args.json == "-":
-        print(json.dumps(report, indent=2))
-    else:
-        write_json(args.json, report)
+def run_service(args) -> int:
+    from proteus_edge.deploy.service import serve
+    from proteus_edge.edge.app import summary
+
+    print(summary(serve(args.config, report=args.json)))
+    return 0
 
 
 def run_flash(args) -> int:
     from proteus_edge.deploy import flash as fl
-    from proteus_edge.core.errors import UserError
 
     if not args.rollback and args.bundle is None:
         raise UserError("give a BUNDLE to flash, or --rollback")
     if args.threads < 1:
         raise UserError("--threads must be at least 1")
-    log = (lambda s: print(s, file=sys.stderr))
+    root = args.root or "/"
     try:
         if args.host:
             from proteus_edge.deploy.remote import flash_remote
 
-            report = flash_remote(args.bundle, args.host, args.root or "/", args.key, args.keep,
+            report = flash_remote(args.bundle, args.host, root, args.key, args.keep,
                                   args.rollback, args.remote_cmd,
                                   [o for opt in args.ssh_option for o in ("-o", opt)],
-                                  health_check=not args.no_health_check,
-                                  threads=args.threads)
+                                  health_check=not args.no_health_check, threads=args.threads)
         elif args.rollback:
-            report = fl.rollback(Path(args.root or "/"))
+            report = fl.rollback(Path(root))
         else:
-            report = fl.flash(args.bundle, Path(args.root or "/"), key=args.key, keep=args.keep,
-                              health_check=None if args.no_health_check
-                              else partial(fl.default_health_check, threads=args.threads),
-                              log=log)
+            health = None if args.no_health_check else partial(fl.default_health_check,
+                                                                threads=args.threads)
+            report = fl.flash(args.bundle, Path(root), key=args.key, keep=args.keep,
+                              health_check=health, log=lambda s: print(s, file=sys.stderr))
     except fl.FlashRolledBack as exc:
-        _emit(args, exc.report)
+        _emit(args.json, exc.report)
         raise
-    _emit(args, report)
+    _emit(args.json, report)
     if args.json != "-":
         print(f"current release: {report['current']}"
               + (f" (was {report['previous']})" if report.get("previous") else ""))
     return 0
+
+
+def _emit(path: str | None, report: dict) -> None:
+    if path == "-":
+        print(json.dumps(report, indent=2))
+    else:
+        write_json(path, report)

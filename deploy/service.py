@@ -1,31 +1,28 @@
 """`proteus-edge service --config config.toml`: the runtime as the systemd unit starts it.
 
-Reads deploy/config.toml's format, logs into the configured directory through a rotating log
-(a new MCAP file by size or age), applies log retention at start and after every rotation, and
-runs the same loop as `proteus-edge run` in this process (so systemd's notify socket and
-watchdog reach the main PID, as `NotifyAccess=main` wants)."""
+Reads deploy/config.toml's format into an edge.app.RunConfig, logs into the configured
+directory through a rotating log (a new MCAP file by size or age), applies log retention at
+start and after every rotation, and runs edge.app.run, the call behind `proteus-edge run`, in
+this process (so systemd's notify socket and watchdog reach the main PID, as
+`NotifyAccess=main` wants)."""
 from __future__ import annotations
 
-import argparse
 import threading
 import time
+import typing
+from dataclasses import fields
 from datetime import datetime, timezone
 from pathlib import Path
 
-from proteus_edge.deploy.retention import RetentionPolicy, enforce
+try:
+    import tomllib
+except ImportError:  # Python 3.10
+    import tomli as tomllib
+
 from proteus_edge.core.errors import UserError
-
-RUN_KEYS = {"bundle": None, "source": None, "serial": None, "mavlink": None, "rate": 5.0,
-            "speed": "1", "threads": 1, "key": None, "yaw": None, "thumbnails": 0.0,
-            "single_view": False}
-
-
-def register(sub) -> None:
-    p = sub.add_parser("service", help="run as the systemd service does (config.toml, log "
-                                       "rotation and retention)")
-    p.add_argument("--config", type=Path, default=Path("/etc/proteus-edge/config.toml"))
-    p.add_argument("--json", help="write the run report to PATH when the service stops")
-    p.set_defaults(func=run_service)
+from proteus_edge.deploy.retention import RetentionPolicy, enforce
+from proteus_edge.edge.app import RunConfig, run
+from proteus_edge.edge.mcap_log import McapLog
 
 
 class RotatingLog:
@@ -42,8 +39,6 @@ class RotatingLog:
         self._open()
 
     def _open(self) -> None:
-        from proteus_edge.edge.mcap_log import McapLog
-
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S")
         path = self.directory / f"proteus-{stamp}-{len(self.files):04d}.mcap"
         self.current = McapLog(path, thumbnails=self.thumbnails)
@@ -87,37 +82,59 @@ class RotatingLog:
             self.current.close()
 
 
-def load_config(path: Path) -> dict:
-    try:
-        import tomllib
-    except ImportError:  # Python 3.10
-        import tomli as tomllib
+# [run] takes RunConfig's fields but these: the service logs through [logs], runs until stopped
+# and writes its report where --json says.
+NOT_IN_CONFIG = ("log", "max_frames", "json")
+LOGS_KEYS = ("directory", "rotate_mb", "rotate_s", "max_total_mb", "min_free_mb")
+KIND_NAMES = {str: "a string", float: "a number", int: "a whole number", bool: "true or false"}
+DEFAULT_BUNDLE = "/opt/proteus-edge/current"
 
+
+def load_config(path: Path) -> dict:
     if not path.is_file():
         raise UserError(f"config {path} does not exist (start from deploy/config.toml)")
     try:
         config = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path}: {exc}") from None
-    unknown = set(config.get("run", {})) - set(RUN_KEYS)
-    if unknown:
-        raise UserError(f"{path}: unknown [run] keys {', '.join(sorted(unknown))}")
-    if not config.get("run", {}).get("source"):
-        raise UserError(f"{path}: [run] source is required (e.g. source = \"oak:\")")
+    _known(path, "", config, ("run", "logs"))
+    _known(path, "[logs] ", config.get("logs", {}), LOGS_KEYS)
     return config
 
 
-def run_service(args) -> int:
-    from proteus_edge.edge.runtime import run_from_args
+def _known(path: Path, table: str, values: dict, known) -> None:
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise UserError(f"{path}: unknown {table}key{'s' * (len(unknown) > 1)} "
+                        f"{', '.join(unknown)} (known: {', '.join(known)})")
 
-    config = load_config(args.config)
-    run = {**RUN_KEYS, "bundle": "/opt/proteus-edge/current", **config.get("run", {})}
+
+def run_config(path: Path, config: dict, report: str | Path | None = None) -> RunConfig:
+    """The [run] table as a RunConfig; a key or a value of the wrong kind is a one-line error."""
+    table = dict(config.get("run", {}))
+    _known(path, "[run] ", table,
+           [f.name for f in fields(RunConfig) if f.name not in NOT_IN_CONFIG])
+    if not table.get("source"):
+        raise UserError(f"{path}: [run] source is required (e.g. source = \"oak:\")")
+    hints = typing.get_type_hints(RunConfig)
+    for key, value in table.items():
+        kinds = typing.get_args(hints[key]) or (hints[key],)
+        if float in kinds and type(value) is int:
+            value = table[key] = float(value)     # TOML's `rate = 5`
+        if type(value) not in kinds:              # type(): true is no number here
+            wanted = " or ".join(KIND_NAMES[k] for k in kinds if k in KIND_NAMES)
+            raise UserError(f"{path}: [run] {key} = {value!r}: give {wanted}")
+    return RunConfig(**{"bundle": DEFAULT_BUNDLE, **table}, json=report)
+
+
+def serve(config_path: Path, report: str | Path | None = None) -> dict:
+    """Run as the service: the [run] table's RunConfig with the [logs] rotating log, until the
+    source ends or SIGTERM; returns the run report (also written to `report`)."""
+    config = load_config(config_path)
+    run_cfg = run_config(config_path, config, report=report)
     logs = config.get("logs", {})
-    ns = argparse.Namespace(**run, log=None, max_frames=None, json=args.json)
-    ns.speed, ns.rate, ns.threads = str(ns.speed), float(ns.rate), int(ns.threads)
-    ns.single_view = bool(ns.single_view)
     log = None
     if logs.get("directory"):
         log = RotatingLog(Path(logs["directory"]), RetentionPolicy.from_config(logs),
-                          thumbnails=float(ns.thumbnails) > 0)
-    return run_from_args(ns, log_writer=log)
+                          thumbnails=run_cfg.thumbnails > 0)
+    return run(run_cfg, log_writer=log)

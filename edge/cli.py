@@ -1,10 +1,16 @@
 """`proteus-edge run` (the localizer on a camera or a recording) and `proteus-edge log recover`.
 
-Heavy imports (onnxruntime, cv2, mcap) happen inside the handlers so `--help` stays fast.
+`run` parses its options into an edge.app.RunConfig and calls edge.app.run. Heavy imports
+(onnxruntime, cv2, mcap) happen inside the handlers so `--help` stays fast.
 """
 from __future__ import annotations
 
 import argparse
+import os
+from dataclasses import fields
+
+from proteus_edge.core.errors import UserError
+from proteus_edge.core.report import write_json
 
 DEFAULT_BUNDLE = "demo-out/bundle"
 
@@ -56,14 +62,18 @@ def register(sub) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from proteus_edge.edge.runtime import run_from_args
+    from proteus_edge.edge.app import RunConfig, run, summary
 
-    return run_from_args(args)
+    if args.bundle == DEFAULT_BUNDLE and not os.path.isdir(args.bundle):
+        raise UserError(f"bundle {args.bundle} does not exist (build the demo bundle with "
+                        f"`make demo`); pass --bundle DIR")
+    config = RunConfig(**{f.name: getattr(args, f.name) for f in fields(RunConfig)})
+    print(summary(run(config)))
+    return 0
 
 
 def _recover(args: argparse.Namespace) -> int:
     from proteus_edge.edge.mcap_log import recover
-    from proteus_edge.core.report import write_json
 
     result = recover(args.input, args.output)
     state = "unfinished/truncated tail dropped" if result["truncated"] else "file was complete"

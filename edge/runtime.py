@@ -7,23 +7,25 @@
   wall-clock second for a replay at ×speed) on the monotonic clock.
 - Per-stage latency (decode, queue wait, crop, stage1, retrieval, stage2, output) and end-to-end
   latency (from the frame leaving the decoder to its pose being queued on every output).
-- SIGINT/SIGTERM set a stop flag: the loop ends, the log is finalized, the serial port closed.
+- `stop_event` ends the loop (edge/app.py sets it on SIGINT/SIGTERM); the source is closed.
+
+edge/app.py opens the bundle, the source and the outputs from a RunConfig and runs this loop.
 """
 from __future__ import annotations
 
 import logging
 import math
-import os
 import resource
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from proteus_edge.core import topics
 from proteus_edge.core.errors import UserError
+from proteus_edge.firmware_bridge import protocol
 
 log = logging.getLogger("proteus_edge.edge.runtime")
 
@@ -147,14 +149,13 @@ class Runtime:
         if self.serial is not None and not self.paused:
             self.serial.send_pose(t_us, est.x, est.y, est.deck_index, None, est.confidence,
                                   est.status, latency.get("localize", 0.0))
-            from proteus_edge.firmware_bridge.protocol import State
-            self.serial.state = State.LOST if lost else State.TRACKING
+            self.serial.state = protocol.State.LOST if lost else protocol.State.TRACKING
         if self.mavlink is not None:
-            from proteus_edge.firmware_bridge.protocol import Pose
             try:
-                self.mavlink.send(Pose(t_us=t_us, x=est.x, y=est.y, deck=est.deck_index,
-                                       heading_deg=None, confidence=est.confidence,
-                                       status=est.status, latency_ms=latency.get("localize", 0)))
+                self.mavlink.send(protocol.Pose(
+                    t_us=t_us, x=est.x, y=est.y, deck=est.deck_index, heading_deg=None,
+                    confidence=est.confidence, status=est.status,
+                    latency_ms=latency.get("localize", 0)))
             except OSError as exc:     # a UDP peer gone, a serial autopilot unplugged
                 log.warning("MAVLink send failed: %s", exc)
 
@@ -171,25 +172,24 @@ class Runtime:
     def _handle_commands(self) -> None:
         if self.serial is None:
             return
-        from proteus_edge.firmware_bridge import protocol as p
-
         for cmd in self.serial.poll_commands():
-            result = p.AckResult.OK
-            if isinstance(cmd, p.ResetHistory):
+            result = protocol.AckResult.OK
+            if isinstance(cmd, protocol.ResetHistory):
                 self.localizer.reset()
-            elif isinstance(cmd, p.DeckHint):
+            elif isinstance(cmd, protocol.DeckHint):
                 deck = getattr(cmd, "deck", None)
                 self.localizer.deck_hint(deck)
-            elif isinstance(cmd, p.SetRate):
+            elif isinstance(cmd, protocol.SetRate):
                 # 0 Hz pauses the pose output (heartbeats go on); localization keeps running
                 self.paused = cmd.hz == 0
                 if cmd.hz > 0:
                     self.rate = float(cmd.hz)
-                self.serial.state = p.State.PAUSED if self.paused else p.State.TRACKING
+                self.serial.state = (protocol.State.PAUSED if self.paused
+                                     else protocol.State.TRACKING)
             else:
-                result = p.AckResult.UNSUPPORTED
+                result = protocol.AckResult.UNSUPPORTED
             try:
-                self.serial.send(p.Ack.for_command(cmd, result))
+                self.serial.send(protocol.Ack.for_command(cmd, result))
             except ValueError:
                 pass
 
@@ -234,8 +234,7 @@ class Runtime:
                         self.stats.gaps += 1
                         log.warning("camera gap: no frame for %.1f s", now - last_frame)
                         if self.serial is not None:   # the heartbeat tells the controller
-                            from proteus_edge.firmware_bridge.protocol import State
-                            self.serial.state = State.DEGRADED
+                            self.serial.state = protocol.State.DEGRADED
                     continue
                 in_gap = False
                 last_frame = now
@@ -285,8 +284,6 @@ class Runtime:
         return self.stats
 
     def _thumbnail(self, frame) -> None:
-        import cv2
-
         img = frame.image
         scale = 320.0 / max(img.shape[1], 1)
         small = cv2.resize(img, (320, max(1, int(img.shape[0] * scale))),
@@ -359,128 +356,3 @@ class Runtime:
             report["log"] = str(self.log.path)
             report["log_messages"] = self.log.messages
         return report
-
-
-# ---------------------------------------------------------------------- the command
-class _progress:
-    """A rich progress bar on stderr over the source's frames (total when the source knows it),
-    showing the last status; off with PROTEUS_NO_PROGRESS=1."""
-
-    def __init__(self, source):
-        self.source = source
-        self.bar = None
-
-    def __enter__(self):
-        if os.environ.get("PROTEUS_NO_PROGRESS") == "1":
-            return lambda est: None
-        import sys
-
-        from rich.console import Console
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                   TimeElapsedColumn)
-
-        total = self.source.expected_frames()
-        self.bar = Progress(TextColumn("{task.description}"), BarColumn(),
-                            MofNCompleteColumn(), TimeElapsedColumn(),
-                            TextColumn("{task.fields[status]}"),
-                            console=Console(file=sys.stderr))
-        self.bar.start()
-        task = self.bar.add_task("localizing", total=total, status="")
-        src = self.source
-
-        def advance(est):
-            self.bar.update(task, completed=src.stats.frames,
-                            status=f"{est.status} {est.deck} ({est.x:.1f}, {est.y:.1f})")
-        return advance
-
-    def __exit__(self, *exc):
-        if self.bar is not None:
-            self.bar.stop()
-        return False
-
-
-def run_from_args(args, log_writer=None) -> int:
-    """`proteus-edge run`; `log_writer` replaces the --log file (the service's rotating log)."""
-    from proteus_edge.core.bundle import load_bundle
-    from proteus_edge.edge.localizer import Localizer, LocalizerConfig
-    from proteus_edge.edge.sources import min_pano_width_for_crop, open_source, parse_speed
-    from proteus_edge.core.report import write_json
-
-    if args.rate <= 0:
-        raise UserError("--rate must be positive (Hz)")
-    if args.threads < 1:
-        raise UserError("--threads must be at least 1")
-    speed = parse_speed(args.speed)
-    bundle_path = args.bundle
-    if not os.path.isdir(bundle_path):
-        hint = " (build the demo bundle with `make demo`)" if bundle_path.rstrip("/") == \
-            "demo-out/bundle" else ""
-        raise UserError(f"bundle {bundle_path} does not exist{hint}; pass --bundle DIR")
-    bundle = load_bundle(bundle_path, key=args.key, contract=True)
-    localizer = Localizer(bundle, threads=args.threads, pano_yaw_deg=args.yaw,
-                          config=LocalizerConfig(single_view=args.single_view))
-    spec = bundle.crop
-    source = open_source(args.source, speed=speed,
-                         min_pano_width=min_pano_width_for_crop(spec.width, spec.hfov_deg))
-
-    serial = mavlink = None
-    runtime = None
-    try:
-        if log_writer is None and args.log:
-            from proteus_edge.edge.mcap_log import McapLog
-            log_writer = McapLog(args.log, thumbnails=args.thumbnails > 0)
-        runtime = Runtime(localizer, source, log_writer, None, None, rate=args.rate, speed=speed,
-                          max_frames=args.max_frames, thumbnail_hz=args.thumbnails,
-                          bundle_id=bundle.id)
-        if args.serial:
-            from proteus_edge import __version__
-            from proteus_edge.edge.serial_out import SerialFeed
-            serial = SerialFeed(args.serial, software_version=__version__,
-                                bundle_version=bundle.id, on_link_change=runtime.link_changed)
-            runtime.serial = serial
-        if args.mavlink:
-            try:
-                from proteus_edge.firmware_bridge.mavlink import MavlinkOutput
-            except ImportError as exc:
-                raise UserError(f"--mavlink needs pymavlink: pip install proteus-edge[mavlink] "
-                                f"({exc})") from None
-            mavlink = MavlinkOutput(args.mavlink, deck_y_offsets={
-                d.index: d.y_offset for d in bundle.decks.decks})
-            runtime.mavlink = mavlink
-
-        def stop(signum, _frame):
-            runtime.stop_event.set()
-
-        from proteus_edge.edge.sdnotify import Notifier
-
-        runtime.notifier = Notifier()     # a no-op unless systemd set NOTIFY_SOCKET
-        old = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            runtime.notifier.ready(f"bundle {bundle.id} loaded, source {args.source}")
-            with _progress(source) as advance:
-                runtime.on_frame = advance
-                runtime.run()
-            runtime.notifier.stopping()
-        finally:
-            for sig, handler in old.items():
-                signal.signal(sig, handler)
-    finally:
-        if serial is not None:
-            serial.close()
-        if mavlink is not None:
-            mavlink.close()
-        if log_writer is not None:
-            log_writer.close()
-    report = runtime.report()
-    write_json(args.json, report)
-    acc = " ".join(f"{d}: mean {a['mean_m']:.2f} m p90 {a['p90_m']:.2f} m"
-                   for d, a in report["accuracy"].items())
-    ok = report["accuracy_by_status"].get("ok")
-    if ok:
-        acc += f"; sent as ok: mean {ok['mean_m']:.2f} m max {ok['max_m']:.2f} m"
-    print(f"processed {report['processed']} frames in {report['wall_s']:.1f} s "
-          f"(dropped {report['dropped_stale']} stale, {report['source_stats']['decode_failures']} "
-          f"undecodable, {report['failed']} failed); status {report['status']}; "
-          f"e2e p50 {report['e2e_p50_ms'] or 0:.1f} ms p99 {report['e2e_p99_ms'] or 0:.1f} ms"
-          + (f"; {acc}" if acc else ""))
-    return 0

@@ -6,8 +6,14 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "edge"))
+import pytest  # noqa: E402
 from edge_testkit import build_bundle, pano_image, truth_xy, write_recording  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
+
+from proteus_edge.core.errors import UserError  # noqa: E402
+from proteus_edge.deploy import service  # noqa: E402
+from proteus_edge.deploy.service import load_config, run_config  # noqa: E402
+from proteus_edge.edge.app import RunConfig  # noqa: E402
 
 N = 15
 
@@ -65,4 +71,39 @@ def test_bad_config_is_one_line(tmp_path):
     config.write_text('[run]\nsorce = "oak:"\n')
     proc = subprocess.run([sys.executable, "-m", "proteus_edge", "service", "--config",
                            str(config)], capture_output=True, text=True)
-    assert proc.returncode == 2 and "unknown [run] keys sorce" in proc.stderr
+    assert proc.returncode == 2 and "unknown [run] key sorce (known: bundle, source" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def _run_config(tmp_path, text: str):
+    path = tmp_path / "config.toml"
+    path.write_text(text)
+    return run_config(path, load_config(path), report="r.json")
+
+
+def test_the_run_table_becomes_a_run_config(tmp_path):
+    config = _run_config(tmp_path, '[run]\nsource = "oak:"\nrate = 5\nspeed = 2\nthreads = 3\n'
+                                   'single_view = true\nserial = "loop://"\n'
+                                   '[logs]\ndirectory = "/tmp/logs"\n')
+    assert config == RunConfig(bundle="/opt/proteus-edge/current", source="oak:", rate=5.0,
+                               speed=2.0, threads=3, single_view=True, serial="loop://",
+                               json="r.json")
+    assert type(config.rate) is float
+    # the file the package installs is valid as it ships
+    shipped = Path(service.__file__).with_name("config.toml")
+    assert run_config(shipped, load_config(shipped)).source == "oak:"
+
+
+@pytest.mark.parametrize("text, message", [
+    ('[run]\nsource = "oak:"\nlog = "x.mcap"\n', "unknown [run] key log "),
+    ('[run]\nsource = "oak:"\nthreads = 1.5\n', "[run] threads = 1.5: give a whole number"),
+    ('[run]\nsource = "oak:"\nrate = "fast"\n', "[run] rate = 'fast': give a number"),
+    ('[run]\nsource = "oak:"\nsingle_view = 1\n', "single_view = 1: give true or false"),
+    ('[run]\nrate = 5\n', "[run] source is required"),
+    ('[run]\nsource = "oak:"\n[logs]\nrotate = 1\n', "unknown [logs] key rotate "),
+    ('[run]\nsource = "oak:"\n[log]\n', "unknown key log "),
+])
+def test_a_bad_key_or_value_is_a_one_line_error_naming_it(tmp_path, text, message):
+    with pytest.raises(UserError) as err:
+        _run_config(tmp_path, text)
+    assert message in str(err.value) and "\n" not in str(err.value)

@@ -69,23 +69,22 @@ def register(sub) -> None:
 
 
 def run_export(args) -> int:
-    from proteus_edge.core.bundle import pack_bundle
-    from proteus_edge.export.main import ExportToleranceError, export
+    from proteus_edge.export.main import ExportConfig, ExportToleranceError, export
     from proteus_edge.export.quantize import QuantSettings
 
     quant = replace(QuantSettings(), method=args.quant_method, per_channel=not args.per_tensor,
                     reduce_range=args.reduce_range, exclude_op_types=tuple(args.exclude_op),
                     float_first_convs=args.float_first_convs)
+    config = ExportConfig(models=args.models, data=args.data, out=args.out,
+                          precision=args.precision, calib_images=args.calib_images, quant=quant,
+                          stage1_onnx=args.stage1_onnx, camera=args.camera,
+                          mount_yaw=args.mount_yaw, sign=args.sign, tar=args.tar,
+                          tol_r1=args.tol_r1, tol_s2_pct=args.tol_stage2, threads=args.threads)
     try:
-        report = export(args.models, args.data, args.out, args.precision, args.calib_images,
-                        args.sign, args.stage1_onnx, quant, args.tol_r1, args.tol_stage2,
-                        args.threads, args.camera, args.mount_yaw,
-                        log=lambda s: print(s, file=sys.stderr))
+        report = export(config, log=lambda s: print(s, file=sys.stderr))
     except ExportToleranceError as exc:
         write_json(args.json, exc.report)
         raise
-    if args.tar:
-        report["tar"] = str(pack_bundle(args.out, args.tar))
     write_json(args.json, report)
     m = report["eval_" + args.precision]["mean_over_decks"]
     print(f"bundle {args.out}: stage 1 {args.precision}, stage 2 {report['stage2_precision']}, "

@@ -16,11 +16,22 @@ merged one batch at a time (memory of one batch) with `calib_bins` bins, and the
 calibration)."""
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import tempfile
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from proteus_edge.core.report import progress
+
+# onnx and onnxruntime (a second to import) load in the functions that use them:
+# `proteus-edge --help` reads QuantSettings' defaults from here.
+
+log = logging.getLogger("proteus_edge.export.quantize")
 
 METHODS = ("minmax", "entropy", "percentile")
 ACTIVATIONS = ("u8", "s8")
@@ -85,56 +96,59 @@ class QuantSettings:
             raise ValueError(f"quantization format {self.quant_format!r}: use one of {FORMATS}")
 
 
-class ArrayCalibrationReader:
-    """Feeds calibration images one batch at a time to the ONNX Runtime calibrator."""
-
-    def __init__(self, input_name: str, images: np.ndarray, batch: int = 8):
-        self.input_name, self.images, self.batch = input_name, images, batch
-        self._pos = 0
-
-    def get_next(self):
-        if self._pos >= len(self.images):
-            return None
-        chunk = self.images[self._pos:self._pos + self.batch]
-        self._pos += self.batch
-        return {self.input_name: np.ascontiguousarray(chunk, dtype=np.float32)}
-
-    def rewind(self):
-        self._pos = 0
+BATCH = 8      # calibration images per ONNX Runtime run
 
 
-class _DictReader:
-    def __init__(self, arrays: dict[str, np.ndarray], batch: int = 8):
-        self.arrays, self.batch = arrays, batch
-        self.n = len(next(iter(arrays.values())))
-        self._pos = 0
+def _batches(calibration, input_name: str) -> list[dict[str, np.ndarray]]:
+    """An image array (single-input models) or {input name: array} as float32 input batches."""
+    arrays = {input_name: calibration} if isinstance(calibration, np.ndarray) else calibration
+    n = len(next(iter(arrays.values())))
+    return [{k: np.ascontiguousarray(v[i:i + BATCH], dtype=np.float32) for k, v in arrays.items()}
+            for i in range(0, n, BATCH)]
+
+
+class _Reader:
+    """ONNX Runtime's CalibrationDataReader over an iterator of batches."""
+
+    def __init__(self, batches):
+        self._it = iter(batches)
 
     def get_next(self):
-        if self._pos >= self.n:
-            return None
-        s = slice(self._pos, self._pos + self.batch)
-        self._pos += self.batch
-        return {k: np.ascontiguousarray(v[s], dtype=np.float32) for k, v in self.arrays.items()}
-
-    def rewind(self):
-        self._pos = 0
+        return next(self._it, None)
 
 
-class _OneBatch:
-    """A reader over a single batch: one histogram-calibrator pass holds one batch only."""
+class _RootRecords(logging.Filter):
+    """Takes ONNX Runtime's `logging.warning(...)` advice off the root logger into ours."""
 
-    def __init__(self, batch: dict):
-        self._batch = batch
+    def filter(self, record: logging.LogRecord) -> bool:
+        if "onnxruntime" not in record.pathname:
+            return True
+        log.debug("onnxruntime: %s", record.getMessage())
+        return False
 
-    def get_next(self):
-        batch, self._batch = self._batch, None
-        return batch
 
+@contextmanager
+def quiet_onnxruntime():
+    """ONNX Runtime's quantization tools print progress to stdout ("Collecting tensor data and
+    making histogram ...") and log advice on the root logger; both go to this module's debug
+    log instead, so a command shows its own progress bar and nothing else. A handler on the
+    root logger for the duration keeps `logging.warning` from calling basicConfig. Sessions
+    made meanwhile log errors only (not graph-optimizer notes)."""
+    import onnxruntime as ort
 
-def _reader(calibration, input_name: str):
-    if isinstance(calibration, np.ndarray):
-        return ArrayCalibrationReader(input_name, calibration)
-    return _DictReader(calibration)
+    root, quiet, handler = logging.getLogger(), _RootRecords(), logging.NullHandler()
+    root.addFilter(quiet)
+    root.addHandler(handler)
+    ort.set_default_logger_severity(3)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()) as printed:
+            yield
+    finally:
+        ort.set_default_logger_severity(2)      # ONNX Runtime's default, warnings
+        root.removeHandler(handler)
+        root.removeFilter(quiet)
+        if printed.getvalue().strip():
+            log.debug("onnxruntime printed:\n%s", printed.getvalue().rstrip())
 
 
 def _op_types() -> list[str]:
@@ -144,9 +158,9 @@ def _op_types() -> list[str]:
 
 
 def calibrate(model_path: Path, calibration, settings: QuantSettings, cache_path: Path,
-              input_name: str = "image") -> Path:
+              input_name: str = "image", description: str = "int8 calibration") -> Path:
     """Activation ranges of `model_path` on the calibration data, written to `cache_path`
-    (ORT's calibration-cache JSON) for `quantize_model`."""
+    (ORT's calibration-cache JSON) for `quantize_model`; a progress bar counts the batches."""
     from onnxruntime.quantization.calibrate import (CalibrationMethod, TensorData, TensorsData,
                                                     create_calibrator, save_tensors_data)
 
@@ -159,15 +173,16 @@ def calibrate(model_path: Path, calibration, settings: QuantSettings, cache_path
     else:
         extra |= {"num_bins": settings.calib_bins, "num_quantized_bins": 128,
                   "percentile": settings.percentile}
-    reader = _reader(calibration, input_name)
-    with tempfile.TemporaryDirectory(prefix="proteus-calib-") as tmp:
+    batches = _batches(calibration, input_name)
+    with tempfile.TemporaryDirectory(prefix="proteus-calib-") as tmp, quiet_onnxruntime():
         cal = create_calibrator(Path(model_path), _op_types(), str(Path(tmp) / "augmented.onnx"),
                                 method, extra_options=extra)
+        bar = progress(batches, description=f"{description} ({settings.method})")
         if settings.method == "minmax":
-            cal.collect_data(reader)   # keeps only per-batch min/max: cheap
+            cal.collect_data(_Reader(bar))   # keeps only per-batch min/max: cheap
         else:
-            while (batch := reader.get_next()) is not None:
-                cal.collect_data(_OneBatch(batch))   # histograms merged batch by batch
+            for batch in bar:                # histograms merged batch by batch
+                cal.collect_data(_Reader([batch]))
         ranges = cal.compute_data()
         if settings.method != "minmax" and not settings.activation_symmetric:
             # The entropy threshold is symmetric about 0; clip it to the values seen so a
@@ -310,14 +325,17 @@ def fold_input_quantization(model) -> bool:
     return True
 
 
-def quantize_model(fp32_path: Path, int8_path: Path, calibration: dict[str, np.ndarray] | np.ndarray | None,
+def quantize_model(fp32_path: Path, int8_path: Path,
+                   calibration: dict[str, np.ndarray] | np.ndarray | None,
                    settings: QuantSettings = QuantSettings(), input_name: str = "image",
-                   ranges: Path | None = None) -> Path:
+                   ranges: Path | None = None, description: str = "int8 calibration") -> Path:
     """`calibration` is an image array for single-input models, or {input name: array} for
     stage 2 (all arrays with the same first dimension). `ranges`: a calibration cache from
-    `calibrate` with the same method (then `calibration` may be None)."""
+    `calibrate` with the same method (then `calibration` may be None). `description` names
+    the calibration's progress bar."""
     import onnx
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.calibrate import CalibrationMethod
 
     settings.check()
     graph = onnx.load(str(fp32_path)).graph
@@ -325,8 +343,6 @@ def quantize_model(fp32_path: Path, int8_path: Path, calibration: dict[str, np.n
         if settings.only_prefixes else None
     act = {"u8": QuantType.QUInt8, "s8": QuantType.QInt8}[settings.activation]
     fmt = {"qdq": QuantFormat.QDQ, "qoperator": QuantFormat.QOperator}[settings.quant_format]
-    from onnxruntime.quantization.calibrate import CalibrationMethod
-
     method = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
               "percentile": CalibrationMethod.Percentile}[settings.method]
     extra = {"ActivationSymmetric": settings.activation_symmetric}
@@ -335,14 +351,15 @@ def quantize_model(fp32_path: Path, int8_path: Path, calibration: dict[str, np.n
     with tempfile.TemporaryDirectory(prefix="proteus-quant-") as tmp:
         if ranges is None:
             ranges = calibrate(fp32_path, calibration, settings, Path(tmp) / "ranges.json",
-                               input_name)
-        quantize_static(str(fp32_path), str(int8_path), None, quant_format=fmt,
-                        op_types_to_quantize=_op_types(), activation_type=act,
-                        weight_type=QuantType.QInt8, per_channel=settings.per_channel,
-                        reduce_range=settings.reduce_range, calibrate_method=method,
-                        nodes_to_exclude=_excluded_nodes(graph, settings),
-                        nodes_to_quantize=only, calibration_cache_path=str(ranges),
-                        extra_options=extra)
+                               input_name, description)
+        with quiet_onnxruntime():
+            quantize_static(str(fp32_path), str(int8_path), None, quant_format=fmt,
+                            op_types_to_quantize=_op_types(), activation_type=act,
+                            weight_type=QuantType.QInt8, per_channel=settings.per_channel,
+                            reduce_range=settings.reduce_range, calibrate_method=method,
+                            nodes_to_exclude=_excluded_nodes(graph, settings),
+                            nodes_to_quantize=only, calibration_cache_path=str(ranges),
+                            extra_options=extra)
         if settings.fold_input and settings.float_first_convs == 0 \
                 and settings.activation == "u8" and not settings.activation_symmetric:
             model = onnx.load(str(int8_path))

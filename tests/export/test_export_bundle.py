@@ -1,53 +1,106 @@
-"""The whole export on the tiny fixture: the same inputs give the same bundle bytes, and a
-user's stage 1 whose features stage 2 was not trained on is refused."""
+"""The whole export on the tiny fixture: the same inputs give the same bundle bytes wherever
+they lie, the bundle names no path of the building machine, and a user's stage 1 whose features
+stage 2 was not trained on is refused."""
 import hashlib
 import json
+import shutil
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
 from torch import nn
 
 from proteus_edge.core.errors import UserError
-from proteus_edge.core.bundle import load_bundle, opened_bundle, pack_bundle
-from proteus_edge.export.main import export
+from proteus_edge.core.bundle import load_bundle, opened_bundle
+from proteus_edge.export.main import ExportConfig, export
 
 
 def sha(path):
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def test_export_is_reproducible(tiny_xhz, tiny_models, tmp_path):
-    hashes, tars = [], []
+def _models_with_weights(tiny_models, root: Path) -> Path:
+    """The fixture's models, copied under `root`, naming a weights file there by its absolute
+    path as `proteus-edge train` does for the backbone weights it started from."""
+    models = root / "models"
+    shutil.copytree(tiny_models, models)
+    weights = root / "weights" / "lite0.pth"
+    weights.parent.mkdir()
+    weights.write_bytes(b"the same weights file on every machine")
+    cfg = json.loads((models / "stage1.json").read_text())
+    (models / "stage1.json").write_text(json.dumps({**cfg, "weights_source": str(weights)}))
+    return models
+
+
+@pytest.fixture(scope="module")
+def two_exports(tiny_xhz, tiny_models, tmp_path_factory):
+    """The same models and survey exported twice from two build trees."""
+    runs = []
     for k in range(2):
-        out = tmp_path / f"run{k}" / "bundle"
+        root = tmp_path_factory.mktemp(f"build{k}")
         # Tolerances off: the fixture's models are untrained, only the bytes are judged.
-        export(tiny_models, tiny_xhz, out, "int8", calib_images=16, tol_r1=100, tol_s2_pct=1e9)
-        hashes.append({f: sha(out / f) for f in ("stage1.onnx", "stage2.onnx", "map.npz",
-                                                  "manifest.json")})
-        tars.append(pack_bundle(out, tmp_path / f"run{k}" / "bundle.tar").read_bytes())
+        report = export(ExportConfig(models=_models_with_weights(tiny_models, root),
+                                     data=tiny_xhz, out=root / "bundle", calib_images=16,
+                                     tol_r1=100, tol_s2_pct=1e9, tar=root / "bundle.tar"))
+        runs.append((root, report))
+    return runs
+
+
+def test_export_is_reproducible(two_exports, tiny_xhz):
+    hashes = [{f: sha(root / "bundle" / f) for f in ("stage1.onnx", "stage2.onnx", "map.npz",
+                                                      "manifest.json")}
+              for root, _ in two_exports]
     assert hashes[0] == hashes[1]
+    tars = [(root / "bundle.tar").read_bytes() for root, _ in two_exports]
     assert tars[0] == tars[1]
+    assert two_exports[0][1]["tar"] == str(two_exports[0][0] / "bundle.tar")
     # What export writes passes the manifest schema and the contract, as a folder and packed.
-    bundle = load_bundle(tmp_path / "run0" / "bundle", contract=True)
-    with opened_bundle(tmp_path / "run0" / "bundle.tar", contract=True) as packed:
-        assert packed.id == bundle.id
+    root = two_exports[0][0]
+    loaded = load_bundle(root / "bundle", contract=True)
+    with opened_bundle(root / "bundle.tar", contract=True) as packed:
+        assert packed.id == loaded.id
     # The manifest carries the survey's deck exits for the edge tracker. The fixture's scenes
     # are recorded apart (every clock starts at 0), so there are none, and the rule stays off.
     from proteus_edge.model.data import crop_table, load_survey
     from proteus_edge.model.evaluate import survey_exits
-    manifest = json.loads((tmp_path / "run0" / "bundle" / "manifest.json").read_text())
+    bundle = two_exports[0][0] / "bundle"
+    manifest = json.loads((bundle / "manifest.json").read_text())
     assert manifest["deck_exits"] == {} == survey_exits(crop_table(load_survey(tiny_xhz)))
     # The selftest frames are the survey's recorded panoramas, byte for byte, so the health
     # check on the robot runs the 360° camera's path (cut on the device, every view).
     assert [f["kind"] for f in manifest["selftest"]] == ["pano"] * 3
     recorded = {sha(p) for p in tiny_xhz.glob("survey/*/pano/*.jpg")}
-    assert all(sha(tmp_path / "run0" / "bundle" / f["image"]) in recorded
+    assert all(sha(bundle / f["image"]) in recorded
                for f in manifest["selftest"])
     # The int8 model really is quantized (not a copy of the fp32 file).
     import onnx
-    ops = {n.op_type for n in onnx.load(str(tmp_path / "run0" / "bundle" / "stage1.onnx")).graph.node}
+    ops = {n.op_type for n in onnx.load(str(bundle / "stage1.onnx")).graph.node}
     assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
+
+
+def _strings(value):
+    if isinstance(value, dict):
+        for v in value.values():
+            yield from _strings(v)
+    elif isinstance(value, list):
+        for v in value:
+            yield from _strings(v)
+    elif isinstance(value, str):
+        yield value
+
+
+def test_the_manifest_names_no_path_of_the_build_machine(two_exports, tiny_xhz):
+    root, _ = two_exports[0]
+    manifest = json.loads((root / "bundle" / "manifest.json").read_text())
+    absolute = [s for s in _strings(manifest) if s.startswith("/")]
+    assert absolute == []
+    places = (str(root), str(tiny_xhz), str(Path.home()))
+    assert [s for s in _strings(manifest) if any(p in s for p in places)] == []
+    # the weights are named by file name and content instead
+    stage1 = manifest["models"]["stage1"]
+    assert stage1["weights_source"] == "lite0.pth"
+    assert stage1["weights_sha256"] == sha(root / "weights" / "lite0.pth")
 
 
 class OtherVPR(nn.Module):
@@ -73,7 +126,8 @@ def test_user_stage1_with_other_feature_dim_is_refused(tiny_xhz, tiny_models, tm
     out = tmp_path / "bundle"
     with pytest.raises(UserError, match=r"'feature' output has 48 values but the stage 2 .* "
                                         r"trained on 3840-value features") as err:
-        export(tiny_models, tiny_xhz, out, "int8", calib_images=16, stage1_onnx=path)
+        export(ExportConfig(models=tiny_models, data=tiny_xhz, out=out, calib_images=16,
+                            stage1_onnx=path))
     assert "\n" not in str(err.value)
     assert not out.exists()
 

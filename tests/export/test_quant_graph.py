@@ -3,6 +3,7 @@ into the input's QuantizeLinear (exactly: the stem sees the normalized input on 
 quantization grid), the stem padded to 4 input channels so ONNX Runtime fuses it into an
 integer conv with them, and the tail after the last Conv in float except the projection's
 integer matmul and GeM's clamp."""
+import logging
 from dataclasses import replace
 
 import numpy as np
@@ -142,3 +143,24 @@ def test_percentile_calibration_clips_the_tails_it_is_told_to(tiny_stage1):
     assert all(narrow[k][0] >= wide[k][0] - 1e-6 and narrow[k][1] <= wide[k][1] + 1e-6
                for k in wide)
     assert sum(narrow[k][1] < wide[k][1] - 1e-6 for k in wide) >= len(wide) // 4
+
+
+def test_quantizing_shows_its_progress_bar_and_nothing_else(tiny_stage1, capfd, caplog,
+                                                            monkeypatch):
+    """ONNX Runtime's calibration prints and root-logger advice (here: pre-process the model
+    first, as the plain fp32 file is not) stay off the terminal; the bar counts batches."""
+    monkeypatch.delenv("PROTEUS_NO_PROGRESS", raising=False)
+    fp32, _, calib, tmp = tiny_stage1
+    caplog.set_level(logging.DEBUG)
+    for method in ("percentile", "minmax"):
+        quantize_model(fp32, tmp / f"quiet-{method}.onnx", calib,
+                       QuantSettings(method=method), description="calibrating")
+    out, err = capfd.readouterr()
+    assert out == ""
+    assert [line for line in err.splitlines() if line.strip()] == [
+        line for line in err.splitlines() if line.startswith("calibrating (") and "2/2" in line]
+    assert len(err.strip().splitlines()) == 2
+    assert not [r for r in caplog.records if "onnxruntime" in r.pathname]
+    advice = [r for r in caplog.records if r.name == "proteus_edge.export.quantize"]
+    assert any("pre-processing" in r.getMessage() for r in advice)
+    assert all(r.levelno == logging.DEBUG for r in advice)

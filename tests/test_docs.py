@@ -127,21 +127,9 @@ def _history_hits(path: Path) -> list[str]:
     return hits
 
 
-# Checked on their own so that the rest of the tree is held to the rule meanwhile; strict, so
-# the mark fails once the file is clean and must then be removed.
-PENDING = ["export/main.py"]
-
-
 def test_tracked_files_speak_of_the_project_itself():
-    hits = [h for p in tracked_text_files()
-            if p.relative_to(ROOT).as_posix() not in PENDING for h in _history_hits(p)]
+    hits = [h for p in tracked_text_files() for h in _history_hits(p)]
     assert not hits, "references to work logs or issues:\n" + "\n".join(hits)
-
-
-@pytest.mark.parametrize("name", PENDING)
-@pytest.mark.xfail(strict=True, reason="its latency comment still names a tracker issue")
-def test_pending_files_speak_of_the_project_itself(name):
-    assert not _history_hits(ROOT / name)
 
 
 def test_history_patterns_catch_what_they_are_for(tmp_path):

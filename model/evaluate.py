@@ -245,6 +245,8 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
                                 "mean_m": float(err.mean()) if len(err) else None,
                                 "p90_m": float(np.quantile(err, 0.9)) if len(err) else None,
                                 "max_m": float(err.max()) if len(err) else None}
+            # an "ok" frame on the wrong deck is the worst a robot can be told
+            out["status_ok"]["n_wrong_deck"] = int((ok & per["wrong_deck"]).sum())
     out["_per_query"] = {k: per[k] for k in ("deck", "seq", "order", "err", "sims", "hit1",
                                              "coarse", "doubt", "on_map")} | {"cues": x}
     return out
@@ -371,15 +373,18 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
     summary["coverage"] = metrics.coverage(mapped, errs)
     summary["n_coarse"] = int(coarse.sum())
     summary["n_confirmed"] = int((consistent & ~coarse).sum())   # stage 2 on an agreeing track
+    wrong_deck = np.zeros(len(q_xy), bool)      # xhz: no tracker, no deck decided
     if protocol != "xhz":
+        wrong_deck = cl["deck"] != q_deck
         summary["deck_right"] = round(100.0 * float((cl["deck"] == q_deck).mean()), 2)
+        summary["n_wrong_deck"] = int(wrong_deck.sum())
         summary["n_lost"] = int(cl["lost"].sum())
         summary["n_deck_doubt"] = int(cl["doubt"].sum())
         summary["over_time"] = {k: metrics.quarter_errors(order, seq, errs[k]) for k in errs}
     per = {"deck": q_deck, "seq": seq, "order": order, "err": errs, "sims": sims, "hit1": hit1,
            "coarse": coarse, "r1_xy": r1_xy, "hist": hist, "est": est, "pinit": pinit,
            "wts": wts, "doubt": doubt, "consistent": consistent, "lost": lost,
-           "on_map": mapped}
+           "on_map": mapped, "wrong_deck": wrong_deck}
     return summary, per
 
 

@@ -5,8 +5,16 @@ robot runs this module (`flash`, `selftest`, `run`), the export writes with it.
     BUNDLE/manifest.json       format_version, contract, crop, coord_norm, decks, calibration,
                                files {name: {sha256, size}}, latency_budget_ms, producer, …
                                (MANIFEST_SCHEMA)
-    BUNDLE/manifest.json.sig   optional: ed25519 signature over the exact manifest bytes (hex)
+    BUNDLE/manifest.json.sig   ed25519 signature over the exact manifest bytes (hex)
     BUNDLE/stage1.onnx, stage2.onnx, map.npz, calib.yaml, selftest/*.jpg
+
+Trust: whatever installs or runs a bundle (`flash`, `selftest`, `run`, `service`) passes
+`trust` to load_bundle: a TrustStore (`<root>/etc/proteus-edge/trusted/*.pub`) or one public
+key file (`--key`, which replaces the store for that command). The signature must verify
+against one of those keys; a signature that does not is always refused; an unsigned bundle
+passes only with `allow_unsigned` (and the Bundle says so, for the reports); no trusted key at
+all refuses every bundle with the line that says how to add one. `trust=None` checks the
+files alone, for tools that only inspect a bundle (`bundle info`, benchmarks).
 
 The rules a bundle obeys, a directory or a .tar alike (`bundle verify`, `flash`, the runtime):
 plain files and folders only (a symbolic link, hard link, device or fifo is refused, never
@@ -25,6 +33,7 @@ import shutil
 import stat
 import tarfile
 import tempfile
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -54,6 +63,10 @@ STAGE2_INPUTS = ("query_feature", "ref_features", "ref_positions", "azimuths")
 STAGE2_OUTPUTS = ("position", "p_init", "weights")
 STAGE2_OUTPUT = STAGE2_OUTPUTS[0]
 
+# A robot's trusted public keys, under its root (`/` on the robot, --root in tests).
+TRUST_DIR = PurePosixPath("etc/proteus-edge/trusted")
+DEFAULT_TRUST_DIR = Path("/") / TRUST_DIR
+
 
 # ------------------------------------------------------------------ the manifest schema
 def _finite(checker, instance) -> bool:
@@ -79,6 +92,9 @@ MANIFEST_SCHEMA = {
     "required": ["format_version", "files", "contract", "crop", "coord_norm", "decks"],
     "properties": {
         "format_version": {"const": FORMAT_VERSION},
+        # grows with every export; a robot refuses a release lower than one it has run.
+        # Bundles exported before the field count as release 0.
+        "release": {"type": "integer", "minimum": 0},
         "files": {
             "type": "object",
             "required": list(REQUIRED_FILES),
@@ -289,9 +305,25 @@ class Bundle:
     id: str              # bundle_id(manifest bytes)
     signed: bool         # a signature file is present
     signature_verified: bool
+    trusted_key: "TrustedKey | None" = None   # the key the signature verified with
+    trusted_by: str | None = None     # where that key came from: the store or --key
+    unsigned_allowed: bool = False    # unsigned, accepted because allow_unsigned was given
 
     def file(self, name: str) -> Path:
         return self.path / name
+
+    @property
+    def release(self) -> int:
+        """The manifest's release number (0 for a bundle exported before it existed)."""
+        return int(self.manifest.get("release", 0))
+
+    @property
+    def trust(self) -> dict:
+        """How this bundle was trusted, as the reports and the run log record it."""
+        key = self.trusted_key
+        return {"signed": self.signed, "signature_verified": self.signature_verified,
+                "key": key.name if key else None, "fingerprint": key.fingerprint if key else None,
+                "trusted_by": self.trusted_by, "allow_unsigned": self.unsigned_allowed}
 
     @property
     def crop(self) -> CropSpec:
@@ -307,13 +339,15 @@ class Bundle:
         return DeckTable.from_dict(self.manifest["decks"])
 
 
-def load_bundle(path, key: Path | None = None, contract: bool = False) -> Bundle:
+def load_bundle(path, trust: "TrustStore | str | Path | None" = None,
+                allow_unsigned: bool = False, contract: bool = False) -> Bundle:
     """Verify a bundle directory: the manifest against MANIFEST_SCHEMA, nothing in the folder
     but plain files the manifest lists (and the manifest and its signature), every file's
-    sha256 and size, and the signature when a key is given; with `contract=True` (the runtime)
-    also the model IO contract names. The path is resolved once (a `current` symlink to its
-    release) and the Bundle reads only from there, so a switch of the link after the check
-    cannot mix releases. Any problem is one UserError line naming the file."""
+    sha256 and size, and the signature against `trust` (a TrustStore, or one public key file:
+    see the module's docstring); with `contract=True` (the runtime) also the model IO contract
+    names. The path is resolved once (a `current` symlink to its release) and the Bundle reads
+    only from there, so a switch of the link after the check cannot mix releases. Any problem
+    is one UserError line naming the file."""
     shown = Path(path)
     if not shown.is_dir():
         raise UserError(f"bundle {shown} does not exist or is not a directory "
@@ -346,18 +380,98 @@ def load_bundle(path, key: Path | None = None, contract: bool = False) -> Bundle
     if contract:
         check_contract(manifest, shown / MANIFEST)
     sig_path = root / SIGNATURE
-    signed, verified = sig_path.is_file(), False
-    if key is not None:
-        if not signed:
-            raise UserError(f"{shown} is not signed, but a key was given ({key})")
-        public = load_public_key(key)
+    signed = sig_path.is_file()
+    if trust is None:
+        return Bundle(root, manifest, bundle_id(raw), signed, False)
+    store = trust if isinstance(trust, TrustStore) else None
+    keys = store.keys() if store else [TrustedKey.read(Path(trust))]
+    source = f"trust store {store.directory}" if store else f"--key {trust}"
+    if not signed and allow_unsigned:
+        return Bundle(root, manifest, bundle_id(raw), False, False, trusted_by=source,
+                      unsigned_allowed=True)
+    if not keys:
+        raise UserError(store.empty_message())
+    if not signed:
+        raise UserError(f"{shown} is not signed; this robot runs only bundles signed with a "
+                        f"key it trusts (export --sign KEY), or an unsigned one with "
+                        f"--allow-unsigned")
+    try:
+        signature = bytes.fromhex(sig_path.read_text().strip())
+    except (ValueError, UnicodeDecodeError):
+        raise UserError(f"{shown / SIGNATURE} is not a hex ed25519 signature") from None
+    for key in keys:
         try:
-            public.verify(bytes.fromhex(sig_path.read_text().strip()), raw)
-        except (InvalidSignature, ValueError):
-            raise UserError(f"{shown / SIGNATURE}: signature does not match {key} "
-                            f"(bundle altered, or signed with another key)") from None
-        verified = True
-    return Bundle(root, manifest, bundle_id(raw), signed, verified)
+            key.public.verify(signature, raw)
+        except InvalidSignature:
+            continue
+        return Bundle(root, manifest, bundle_id(raw), True, True, trusted_key=key,
+                      trusted_by=source)
+    names = ", ".join(f"{k.name} {k.fingerprint}" for k in keys)
+    raise UserError(f"{shown / SIGNATURE}: signature does not match "
+                    f"{'the key' if store is None else 'any trusted key'} ({names}; {source}): "
+                    f"bundle altered, or signed with a key this robot does not trust")
+
+
+# ------------------------------------------------------------------ trusted keys
+def key_fingerprint(key: Ed25519PublicKey) -> str:
+    """sha256 of the raw 32-byte public key, the first 16 hex digits."""
+    raw = key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    return hashlib.sha256(raw).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class TrustedKey:
+    name: str            # the file's name without .pub
+    fingerprint: str
+    path: Path
+    public: Ed25519PublicKey
+
+    @classmethod
+    def read(cls, path: Path) -> "TrustedKey":
+        public = load_public_key(path)
+        name = path.name[:-4] if path.name.endswith(".pub") else path.name
+        return cls(name, key_fingerprint(public), path, public)
+
+
+class TrustStore:
+    """The public keys a robot trusts: every `*.pub` in one folder (`<root>/etc/proteus-edge/
+    trusted`, written by `proteus-edge trust add`). A missing folder trusts nothing; a file
+    there that is not an ed25519 public key is an error, never skipped."""
+
+    def __init__(self, directory):
+        self.directory = Path(directory)
+
+    @classmethod
+    def under(cls, root) -> "TrustStore":
+        return cls(Path(root) / TRUST_DIR)
+
+    def keys(self) -> list[TrustedKey]:
+        if not self.directory.is_dir():
+            return []
+        keys = []
+        for path in sorted(self.directory.glob("*.pub")):
+            try:
+                keys.append(TrustedKey.read(path))
+            except UserError as exc:
+                raise UserError(f"trust store: {exc}; remove it (`proteus-edge trust remove "
+                                f"{path.name[:-4]}`)") from None
+        return keys
+
+    def empty_message(self) -> str:
+        d = self.directory
+        root = d.parents[len(TRUST_DIR.parts) - 1] if d.as_posix().endswith(
+            TRUST_DIR.as_posix()) else None
+        where = f"--root {root}" if root is not None else "--root …"
+        return (f"no trusted key in {d}: this robot refuses every bundle until the fleet's "
+                f"public key is added (`proteus-edge trust add fleet.pub {where}`)")
+
+
+def trust_source(trust_dir=None, key=None) -> "TrustStore | Path":
+    """What a command trusts: `--key PUB` alone when given, else the store in `trust_dir`
+    (default /etc/proteus-edge/trusted)."""
+    if key is not None:
+        return Path(key)
+    return TrustStore(DEFAULT_TRUST_DIR if trust_dir is None else trust_dir)
 
 
 # ------------------------------------------------------------------ the tar reader
@@ -465,20 +579,20 @@ def unpack_bundle(source: Path, dest: Path) -> Path:
 
 
 @contextmanager
-def opened_bundle(source: Path, key: Path | None = None, contract: bool = False
-                  ) -> Iterator[Bundle]:
+def opened_bundle(source: Path, trust=None, allow_unsigned: bool = False,
+                  contract: bool = False) -> Iterator[Bundle]:
     """A verified Bundle from a directory (checked in place) or a .tar (unpacked by
     unpack_bundle into a temporary folder that lives as long as the with block; messages name
     the tar, not the folder)."""
     source = Path(source)
     if source.is_dir():
-        yield load_bundle(source, key, contract)
+        yield load_bundle(source, trust, allow_unsigned, contract)
         return
     with tempfile.TemporaryDirectory(prefix="proteus-bundle-") as tmp:
         dest = Path(tmp) / "bundle"
         try:
             unpack_bundle(source, dest)
-            bundle = load_bundle(dest, key, contract)
+            bundle = load_bundle(dest, trust, allow_unsigned, contract)
         except UserError as exc:
             raise UserError(str(exc).replace(str(dest), str(source))) from None
         except OSError as exc:
@@ -488,16 +602,23 @@ def opened_bundle(source: Path, key: Path | None = None, contract: bool = False
 
 
 # ------------------------------------------------------------------ writing, signing, packing
+def default_release() -> int:
+    """A release number that grows with time: the UTC time as YYYYMMDDHHMMSS."""
+    return int(time.strftime("%Y%m%d%H%M%S", time.gmtime()))
+
+
 def write_manifest(bundle: Path, fields: dict) -> Path:
-    """manifest.json listing the sha256 and size of every file in the bundle folder.
-    Keys are sorted so the same inputs give the same bytes."""
+    """manifest.json listing the sha256 and size of every file in the bundle folder, with
+    `release` (default_release() unless the fields give one). Keys are sorted so the same
+    inputs give the same bytes."""
     bundle = Path(bundle)
     files = {}
     for rel in sorted(rel.as_posix() for rel, is_dir in _entries(bundle, bundle) if not is_dir):
         if rel not in (MANIFEST, SIGNATURE):
             f = bundle / rel
             files[rel] = {"sha256": sha256_file(f), "size": f.stat().st_size}
-    manifest = {**fields, "format_version": FORMAT_VERSION, "files": files}
+    manifest = {"release": default_release(), **fields, "format_version": FORMAT_VERSION,
+                "files": files}
     path = bundle / MANIFEST
     path.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     (bundle / SIGNATURE).unlink(missing_ok=True)  # any old signature no longer applies

@@ -146,12 +146,17 @@ class Remote:
 def flash_remote(bundle: Path, host: str, root: str = "/", key: Path | None = None,
                  keep: int = 3, rollback: bool = False, remote_cmd: str = "proteus-edge",
                  ssh_options: list[str] | None = None, health_check: bool = True,
-                 threads: int = 1) -> dict:
+                 threads: int = 1, allow_unsigned: bool = False,
+                 allow_downgrade: bool = False) -> dict:
+    """`proteus-edge flash` (or `--rollback`) run on the robot, against its own trust store;
+    `key` is copied there and passed as --key."""
     remote = Remote(host, ssh_options)
     base = f"{root.rstrip('/')}/opt/proteus-edge"
     argv = shlex.split(remote_cmd) + ["flash", "--json", "-", "--root", root]
+    uploaded = []
     if rollback:
         argv.append("--rollback")
+        remote.run(["mkdir", "-p", f"{base}/.incoming"])
     else:
         bundle = Path(bundle)
         if not bundle.exists():
@@ -159,27 +164,60 @@ def flash_remote(bundle: Path, host: str, root: str = "/", key: Path | None = No
         rid = upload_name(bundle)
         incoming = f"{base}/.incoming/{rid}" + ("" if bundle.is_dir() else ".tar")
         remote.run(["mkdir", "-p", f"{base}/.incoming" + (f"/{rid}" if bundle.is_dir() else "")])
+        uploaded.append(incoming)
         remote.copy(bundle, incoming)
         argv += [incoming, "--keep", str(keep)]
-        if key is not None:
-            remote_key = f"{base}/.incoming/{rid}.pub"
-            remote.copy(Path(key), remote_key)
-            argv += ["--key", remote_key]
-        if not health_check:
-            argv.append("--no-health-check")
-        argv += ["--threads", str(threads)]
+        if allow_downgrade:
+            argv.append("--allow-downgrade")
+    if key is not None:
+        remote_key = f"{base}/.incoming/{Path(key).name}"     # its name names it in reports
+        uploaded.append(remote_key)
+        remote.copy(Path(key), remote_key)
+        argv += ["--key", remote_key]
+    if allow_unsigned:
+        argv.append("--allow-unsigned")
+    if not health_check:
+        argv.append("--no-health-check")
+    argv += ["--threads", str(threads)]
     proc = remote.run(argv)
-    if not rollback:  # the release (or nothing) is installed now; drop the uploaded copy
-        remote.run(["rm", "-rf", incoming] + ([f"{base}/.incoming/{rid}.pub"] if key else []),
-                   check=False)
+    if uploaded:  # the release (or nothing) is installed now; drop the uploaded copies
+        remote.run(["rm", "-rf", *uploaded], check=False)
+    return _remote_report(remote, proc, remote_cmd, "flash", host)
+
+
+def trust_remote(action: str, host: str, root: str = "/", key: Path | None = None,
+                 name: str | None = None, remote_cmd: str = "proteus-edge",
+                 ssh_options: list[str] | None = None) -> dict:
+    """`proteus-edge trust add|list|remove` run on the robot (the key file copied there)."""
+    remote = Remote(host, ssh_options)
+    argv = shlex.split(remote_cmd) + ["trust", action, "--json", "-", "--root", root]
+    uploaded = None
+    if action == "add":
+        from proteus_edge.core.bundle import TrustedKey
+
+        local = TrustedKey.read(Path(key))   # refused here, in one line, before ssh
+        incoming = f"{root.rstrip('/')}/opt/proteus-edge/.incoming"
+        uploaded = f"{incoming}/{sha256_file(Path(key))[:16]}.pub"
+        remote.run(["mkdir", "-p", incoming])
+        remote.copy(Path(key), uploaded)
+        argv += [uploaded, "--name", name or local.name]
+    elif action == "remove":
+        argv.append(name)
+    proc = remote.run(argv)
+    if uploaded:
+        remote.run(["rm", "-f", uploaded], check=False)
+    return _remote_report(remote, proc, remote_cmd, f"trust {action}", host)
+
+
+def _remote_report(remote: Remote, proc, remote_cmd: str, what: str, host: str) -> dict:
     try:
         report = json.loads(proc.stdout)
     except json.JSONDecodeError:
         report = None
     if proc.returncode != 0:
-        last = (proc.stderr.strip().splitlines() or ["remote flash failed"])[-1]
+        last = (proc.stderr.strip().splitlines() or [f"remote {what} failed"])[-1]
         raise UserError(f"on {remote.host}: {last.split('error: ', 1)[-1]}")
     if report is None:
-        raise UserError(f"on {remote.host}: `{remote_cmd} flash` printed no JSON report")
+        raise UserError(f"on {remote.host}: `{remote_cmd} {what}` printed no JSON report")
     report["host"] = host
     return report

@@ -18,6 +18,7 @@ import numpy as np
 
 from proteus_edge.core.errors import UserError
 from proteus_edge.core.report import write_json
+from proteus_edge.edge.cli import add_trust_options
 
 MAX_ERROR_M = 5.0          # a recorded survey frame must land near its own place
 
@@ -25,7 +26,7 @@ MAX_ERROR_M = 5.0          # a recorded survey frame must land near its own plac
 def register(sub) -> None:
     p = sub.add_parser("selftest", help="health check of an installed bundle (used by flash)")
     p.add_argument("--bundle", type=Path, required=True)
-    p.add_argument("--key", type=Path, help="ed25519 public key the bundle must be signed with")
+    add_trust_options(p)
     p.add_argument("--repeat", type=int, default=20, help="timed localizations (default 20)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", help="write the health report to PATH")
@@ -33,14 +34,15 @@ def register(sub) -> None:
 
 
 def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
-             threads: int = 1) -> dict:
-    from proteus_edge.core.bundle import load_bundle
+             threads: int = 1, trust_dir: Path | None = None,
+             allow_unsigned: bool = False) -> dict:
+    from proteus_edge.core.bundle import load_bundle, trust_source
     from proteus_edge.edge.localizer import Localizer
     from proteus_edge.edge.sources import Frame
     from proteus_edge.core.xhz import read_image
 
     t0 = time.monotonic()
-    bundle = load_bundle(bundle_path, key=key)
+    bundle = load_bundle(bundle_path, trust_source(trust_dir, key), allow_unsigned)
     frames_meta = bundle.manifest.get("selftest") or []
     if not frames_meta:
         raise UserError(f"{bundle_path}: the manifest lists no selftest frames (re-export it)")
@@ -90,11 +92,12 @@ def selftest(bundle_path: Path, key: Path | None = None, repeat: int = 20,
             "latency_p99_ms": p99, "latency_budget_ms": budget, "latency_target_ms": target,
             "over_target": p99 > target, "timed_frames": len(latencies),
             # what was exercised: the crops the last frame was retrieved with
-            "views": last.views, "threads": int(threads)}
+            "views": last.views, "threads": int(threads), "trust": bundle.trust}
 
 
 def run_selftest(args) -> int:
-    report = selftest(args.bundle, args.key, args.repeat, args.threads)
+    report = selftest(args.bundle, args.key, args.repeat, args.threads, args.trust_dir,
+                      args.allow_unsigned)
     write_json(args.json, report)
     if report["healthy"]:
         path = "panorama, %d views" % report["views"] if report["views"] > 1 else "one crop"

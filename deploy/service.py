@@ -4,13 +4,18 @@ Reads deploy/config.toml's format into an edge.app.RunConfig, logs into the conf
 directory through a rotating log (a new MCAP file by size or age), applies log retention at
 start and after every rotation, and runs edge.app.run, the call behind `proteus-edge run`, in
 this process (so systemd's notify socket and watchdog reach the main PID, as
-`NotifyAccess=main` wants)."""
+`NotifyAccess=main` wants). Before it starts, when [run] bundle is a flashed robot's
+`current` (`<root>/opt/proteus-edge/current`), deploy.flash.boot_check decides the release:
+the last good one when `current` was left pending by an unfinished flash or fails to verify,
+said in one line and in the report's `boot`. The trust store is then `<root>/etc/proteus-edge/
+trusted` unless [run] trust_dir (or key) says otherwise."""
 from __future__ import annotations
 
+import sys
 import threading
 import time
 import typing
-from dataclasses import fields
+from dataclasses import fields, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -19,7 +24,10 @@ try:
 except ImportError:  # Python 3.10
     import tomli as tomllib
 
+from proteus_edge.core.bundle import TrustStore, trust_source
 from proteus_edge.core.errors import UserError
+from proteus_edge.core.report import write_json
+from proteus_edge.deploy.flash import boot_check, layout_of
 from proteus_edge.deploy.retention import RetentionPolicy, enforce
 from proteus_edge.edge.app import RunConfig, run
 from proteus_edge.edge.mcap_log import McapLog
@@ -132,9 +140,23 @@ def serve(config_path: Path, report: str | Path | None = None) -> dict:
     source ends or SIGTERM; returns the run report (also written to `report`)."""
     config = load_config(config_path)
     run_cfg = run_config(config_path, config, report=report)
+    boot = None
+    layout = layout_of(run_cfg.bundle)
+    if layout is not None:
+        if run_cfg.trust_dir is None:
+            run_cfg = replace(run_cfg, trust_dir=TrustStore.under(layout.root).directory)
+        boot = boot_check(layout, trust_source(run_cfg.trust_dir, run_cfg.key),
+                          run_cfg.allow_unsigned)
+        if boot["fallback"]:
+            print(f"proteus-edge service: {boot['message']}", file=sys.stderr, flush=True)
+            run_cfg = replace(run_cfg, bundle=boot["bundle"])
     logs = config.get("logs", {})
     log = None
     if logs.get("directory"):
         log = RotatingLog(Path(logs["directory"]), RetentionPolicy.from_config(logs),
                           thumbnails=run_cfg.thumbnails > 0)
-    return run(run_cfg, log_writer=log)
+    result = run(run_cfg, log_writer=log)
+    if boot is not None:
+        result["boot"] = boot
+        write_json(report, result)
+    return result

@@ -11,11 +11,13 @@ from __future__ import annotations
 import os
 import signal
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from proteus_edge import __version__
-from proteus_edge.core.bundle import load_bundle
+from proteus_edge.core import topics
+from proteus_edge.core.bundle import load_bundle, trust_source
 from proteus_edge.core.errors import UserError
 from proteus_edge.core.report import ProgressBar, write_json
 from proteus_edge.edge.localizer import Localizer, LocalizerConfig
@@ -31,7 +33,9 @@ class RunConfig:
     """Everything `proteus-edge run` takes; the field names are its options'."""
     bundle: str | Path                   # bundle directory from `proteus-edge export`
     source: str                          # replay.mcap, pano folder, v4l2:/dev/videoN, video, oak:
-    key: str | Path | None = None        # ed25519 public key the bundle must be signed with
+    key: str | Path | None = None        # trust this public key instead of the trust store
+    trust_dir: str | Path | None = None  # the trust store (None: /etc/proteus-edge/trusted)
+    allow_unsigned: bool = False         # accept an unsigned bundle (the report records it)
     log: str | Path | None = None        # the run log (MCAP)
     serial: str | None = None            # pyserial URL: /dev/ttyUSB0@115200, loop://, a pty path
     mavlink: str | None = None           # pymavlink URL: udpout:127.0.0.1:14550, /dev/ttyACM0,57600
@@ -62,7 +66,8 @@ def run(config: RunConfig, log_writer=None) -> dict:
     try:
         config.check()
         speed = parse_speed(config.speed)
-        bundle = load_bundle(config.bundle, key=config.key, contract=True)
+        bundle = load_bundle(config.bundle, trust_source(config.trust_dir, config.key),
+                             config.allow_unsigned, contract=True)
         localizer = Localizer(bundle, threads=config.threads, pano_yaw_deg=config.yaw,
                               config=LocalizerConfig(single_view=config.single_view))
         crop = bundle.crop
@@ -70,6 +75,9 @@ def run(config: RunConfig, log_writer=None) -> dict:
                              min_pano_width=min_pano_width_for_crop(crop.width, crop.hfov_deg))
         if log_writer is None and config.log:
             log_writer = McapLog(config.log, thumbnails=config.thumbnails > 0)
+        if log_writer is not None:    # the log says which release ran and how it was trusted
+            log_writer.json(topics.DIAGNOSTICS, time.time_ns(),
+                            {"bundle_id": bundle.id, "trust": bundle.trust})
         runtime = Runtime(localizer, source, log_writer, rate=config.rate, speed=speed,
                           max_frames=config.max_frames, thumbnail_hz=config.thumbnails,
                           bundle_id=bundle.id)
@@ -89,7 +97,7 @@ def run(config: RunConfig, log_writer=None) -> dict:
         for output in outputs:
             if output is not None:
                 output.close()
-    report = runtime.report()
+    report = {**runtime.report(), "trust": bundle.trust}
     write_json(config.json, report)
     return report
 

@@ -24,8 +24,7 @@ def register(sub) -> None:
     run.add_argument("--bundle", default=DEFAULT_BUNDLE,
                      help=f"bundle directory from `proteus-edge export` (default {DEFAULT_BUNDLE}, "
                           "which `make demo` builds)")
-    run.add_argument("--key", default=None, help="ed25519 public key: refuse an unsigned or "
-                                                 "wrongly signed bundle")
+    add_trust_options(run)
     run.add_argument("--source", required=True,
                      help="replay.mcap | a pano folder | v4l2:/dev/videoN | video file | oak:[id]")
     run.add_argument("--log", default=None, help="write the run log (MCAP, Foxglove schemas)")
@@ -59,6 +58,21 @@ def register(sub) -> None:
     rec.add_argument("--json", default=None, help="write a JSON report")
     rec.set_defaults(func=_recover)
     logp.set_defaults(func=lambda args: (logp.print_help(), 0)[1])
+
+
+def add_trust_options(p) -> None:
+    """--trust-dir, --key, --allow-unsigned: what `run` and `selftest` trust."""
+    p.add_argument("--trust-dir", default=None, metavar="DIR",
+                   help="the trusted public keys (*.pub) a bundle's signature must verify with "
+                        "(default /etc/proteus-edge/trusted, which `proteus-edge trust add` "
+                        "fills)")
+    p.add_argument("--key", default=None, metavar="PUB",
+                   help="trust this ed25519 public key instead of the trust store, for this "
+                        "command (the reports record it)")
+    p.add_argument("--allow-unsigned", action="store_true",
+                   help="accept a bundle without a signature (recorded in the reports); a "
+                        "wrong signature is refused all the same")
+
 
 
 def _run(args: argparse.Namespace) -> int:

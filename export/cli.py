@@ -43,6 +43,9 @@ def register(sub) -> None:
                    help="panoramic camera azimuth relative to the robot's forward axis (deg)")
     e.add_argument("--sign", type=Path, help="ed25519 private key to sign the manifest")
     e.add_argument("--tar", type=Path, help="also pack the bundle into this reproducible .tar")
+    e.add_argument("--release", type=int, default=None, metavar="N",
+                   help="the release number in the signed manifest; robots refuse one lower "
+                        "than they have run (default: the UTC time as YYYYMMDDHHMMSS)")
     e.add_argument("--tol-r1", type=float, default=1.0, help="max R@1 loss, points (default 1)")
     e.add_argument("--tol-stage2", type=float, default=5.0,
                    help="max stage-2 mean error increase, %% (default 5)")
@@ -79,6 +82,7 @@ def run_export(args) -> int:
                           precision=args.precision, calib_images=args.calib_images, quant=quant,
                           stage1_onnx=args.stage1_onnx, camera=args.camera,
                           mount_yaw=args.mount_yaw, sign=args.sign, tar=args.tar,
+                          release=args.release,
                           tol_r1=args.tol_r1, tol_s2_pct=args.tol_stage2, threads=args.threads)
     try:
         report = export(config, log=lambda s: print(s, file=sys.stderr))
@@ -98,7 +102,8 @@ def run_keygen(args) -> int:
     from proteus_edge.core.bundle import generate_keypair
 
     private, public = generate_keypair(args.key)
-    print(f"private key: {private} (keep it secret)\npublic key:  {public} (give it to flash --key)")
+    print(f"private key: {private} (keep it secret)\npublic key:  {public} (trust it on robots: "
+          f"proteus-edge trust add {public} --host …)")
     write_json(args.json, {"private": private, "public": public})
     return 0
 
@@ -106,7 +111,7 @@ def run_keygen(args) -> int:
 def run_verify(args) -> int:
     from proteus_edge.core.bundle import opened_bundle
 
-    with opened_bundle(args.bundle, key=args.key) as bundle:   # a .tar: checked unpacked
+    with opened_bundle(args.bundle, trust=args.key) as bundle:   # a .tar: checked unpacked
         files = bundle.manifest["files"]
     sig = ("signature verified" if bundle.signature_verified
            else "signed (no --key given, signature not checked)" if bundle.signed else "unsigned")

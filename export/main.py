@@ -75,6 +75,7 @@ class ExportConfig:
     mount_yaw: float = 0.0               # panoramic camera azimuth to the robot's forward axis
     sign: Path | None = None             # ed25519 private key to sign the manifest
     tar: Path | None = None              # also pack the bundle into this reproducible .tar
+    release: int | None = None           # the manifest's release (None: core.bundle's default)
     tol_r1: float = 1.0                  # max R@1 loss, points
     tol_s2_pct: float = 5.0              # max stage-2 mean error increase, %
     threads: int = 2                     # ONNX Runtime threads
@@ -87,6 +88,8 @@ class ExportConfig:
             raise UserError("--calib-images must be at least 1")
         if self.threads < 1:
             raise UserError("--threads must be at least 1")
+        if self.release is not None and self.release < 0:
+            raise UserError("--release must be a whole number, 0 or more")
 
 
 class ExportToleranceError(UserError):
@@ -390,6 +393,7 @@ def _manifest_fields(c: ExportConfig, s: Survey, m: Map, map_dtype, selftest: li
     d_dim, f_dim = int(m.desc.shape[1]), int(m.feat.shape[1])
     confidence = c.models / "confidence.json"
     return {
+        **({"release": c.release} if c.release is not None else {}),   # else write_manifest's
         "precision": c.precision, "stage2_precision": report["stage2_precision"],
         "contract": {
             "stage1": {"inputs": {"image": ["N", 3, h, w]}, "color": "RGB",

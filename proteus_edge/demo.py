@@ -1,8 +1,9 @@
 """`proteus-edge demo` (what `make demo` runs): the whole job on the built-in sample vessel.
 
-    sim ─► train ─► eval (xhz, closed-loop, separate-run) ─► export int8 ─► flash into a local
-    root ─► run the edge runtime on an inspection recording at 5 Hz, serial into `listen` over a
-    pseudo-terminal pair, and once as fast as possible ─► report.md, report.json, floor plans
+    sim ─► train ─► eval (xhz, closed-loop, separate-run) ─► export int8, signed with a demo
+    key ─► trust that key in a local robot root and flash into it ─► run the edge runtime on an
+    inspection recording at 5 Hz, serial into `listen` over a pseudo-terminal pair, and once as
+    fast as possible ─► report.md, report.json, floor plans
 
 Every step is the user-facing command run as a subprocess, so the demo exercises exactly what a
 user types. Steps whose outputs exist for the same inputs are skipped (a stamp file records the
@@ -155,10 +156,15 @@ def run_demo(args) -> int:
                             "--cache", cache / "model", "--json", out / f"eval-{protocol}.json"),
                   [out / f"eval-{protocol}.json"], code=STEP_CODE["eval"])
     bundle = out / "bundle"
+    key = out / "demo-key" / "demo"      # the demo's signing key: export signs, the robot trusts
+    if not key.is_file():
+        steps.run("keygen", steps.cli("keygen", key), [])
     steps.run("export", steps.cli("export", "--models", models, "--data", vessel, "--out", bundle,
-                                  "--json", out / "export.json", *preset["export"]),
+                                  "--sign", key, "--json", out / "export.json", *preset["export"]),
               [bundle / "manifest.json", out / "export.json"], code=STEP_CODE["export"])
     root = out / "robot"
+    trusted = root / "etc" / "proteus-edge" / "trusted"
+    steps.run("trust", steps.cli("trust", "add", f"{key}.pub", "--root", root), [])
     steps.run("flash", steps.cli("flash", bundle, "--root", root, "--json", out / "flash.json"),
               [])   # flashing an installed release re-verifies it and is quick
 
@@ -177,7 +183,8 @@ def run_demo(args) -> int:
                           "--json", out / "serial.json"), stdout=capture, stderr=subprocess.DEVNULL)
             time.sleep(1.0)   # listen has its port open before the first frame
             try:
-                steps.run("run-5hz", steps.cli("run", "--bundle", current, "--source", replay,
+                steps.run("run-5hz", steps.cli("run", "--bundle", current, "--trust-dir",
+                                               trusted, "--source", replay,
                                                "--log", out / "run.mcap", "--serial",
                                                cable.paths[0], "--rate", 5, "--speed",
                                                preset["run_speed"], "--json", out / "run.json"), [])
@@ -189,7 +196,8 @@ def run_demo(args) -> int:
                 except subprocess.TimeoutExpired:
                     listen.kill()
                     listen.wait()
-    steps.run("run-max", steps.cli("run", "--bundle", current, "--source", replay, "--log",
+    steps.run("run-max", steps.cli("run", "--bundle", current, "--trust-dir", trusted,
+                                   "--source", replay, "--log",
                                    out / "run-max.mcap", "--speed", "max", "--rate", 1000,
                                    "--json", out / "run-max.json"), [])
     report = write_report(out, vessel, steps.times, steps.skipped,

@@ -59,6 +59,11 @@ def test_demo_tiny_end_to_end_then_cached(tmp_path):
     sep = report["eval"]["separate-run"]["coverage"]
     assert f"On the map ({sep['n_on_map']} frames" in md and f"off it ({sep['n_off_map']} frames)" in md
     assert (out / "robot/opt/proteus-edge/current/manifest.json").is_file()
+    # the export was signed with the demo's key, which the demo robot trusts: flash and run
+    # verified the signature
+    flashed = json.loads((out / "flash.json").read_text())
+    assert flashed["trust"]["signature_verified"] and flashed["trust"]["key"] == "demo"
+    assert run["trust"]["signature_verified"] and not run["trust"]["allow_unsigned"]
     assert (out / "replay.mcap").is_file() and (out / "bundle/manifest.json").is_file()
 
     second = _demo(out, cache)

@@ -73,6 +73,8 @@ def cli(capsys, *args) -> tuple[int, str]:
     (lambda m: m.update(selftest=[{"image": "selftest/000.jpg", "x": 0}]),
      "manifest.json: selftest[0]: 'y' is a required property"),
     (lambda m: m.update(format_version=2), "manifest.json: unknown bundle format version 2"),
+    (lambda m: m.update(release=-1), "manifest.json: release: -1 is less than the minimum of 0"),
+    (lambda m: m.update(release="7"), "manifest.json: release: '7' is not of type 'integer'"),
     (lambda m: m["files"].update({"../x": m["files"]["map.npz"]}),
      "manifest.json: unsafe file name '../x' in files"),
 ])
@@ -84,6 +86,18 @@ def test_schema_errors_are_one_line_naming_the_field(bundle, change, message):
         load_bundle(bundle)
     text = str(err.value)
     assert "\n" not in text and message in text and text.startswith(str(bundle / MANIFEST))
+
+
+def test_every_new_manifest_carries_a_release_that_grows(bundle, tmp_path):
+    """write_manifest stamps `release` (UTC YYYYMMDDHHMMSS) unless the fields give one."""
+    first = load_bundle(bundle).release
+    assert len(str(first)) == 14 and str(first).startswith("20")
+    later = make_bundle(tmp_path / "later", "later")
+    assert load_bundle(later).release >= first
+    manifest = json.loads((later / MANIFEST).read_text())
+    manifest.pop("files")
+    write_manifest(later, {**manifest, "release": 42})
+    assert load_bundle(later).release == 42
 
 
 def test_extra_manifest_fields_are_allowed(bundle):
@@ -150,14 +164,14 @@ def bad_tars(bundle: Path, tmp: Path):
 
 def test_bad_tars_are_refused_by_verify_and_by_flash(bundle, tmp_path, capsys):
     root = tmp_path / "robot"
-    good = flash(bundle, root, health_check=None)["release"]
+    good = flash(bundle, root, health_check=None, allow_unsigned=True)["release"]
     (tmp_path / "tars").mkdir()
     for case, tar, message in bad_tars(bundle, tmp_path / "tars"):
         code, err = cli(capsys, "bundle", "verify", tar)
         assert code == 2 and err.count("\n") == 1 and message in err, (case, err)
         assert str(tar) in err and "proteus-bundle-" not in err     # names the tar, not a tmp dir
         with pytest.raises(UserError, match="untouched") as exc:
-            flash(tar, root, health_check=None)
+            flash(tar, root, health_check=None, allow_unsigned=True)
         assert message in str(exc.value) and "\n" not in str(exc.value), case
         assert Layout(root).current_release() == good
         assert not any(Layout(root).staging.iterdir())
@@ -173,7 +187,7 @@ def test_one_top_level_folder_is_read_the_same_by_verify_and_flash(bundle, tmp_p
         code, _ = cli(capsys, "bundle", "verify", tar, "--json", tmp_path / "v.json")
         assert code == 0
         ids.add(json.loads((tmp_path / "v.json").read_text())["release"])
-        report = flash(tar, tmp_path / f"robot{n}", health_check=None)
+        report = flash(tar, tmp_path / f"robot{n}", health_check=None, allow_unsigned=True)
         ids.add(report["release"])
         current = tmp_path / f"robot{n}" / "opt/proteus-edge/current"
         assert sorted(p.relative_to(current).as_posix() for p in current.rglob("*")) == \
@@ -202,7 +216,7 @@ def test_a_directory_with_a_symlink_or_an_unlisted_file_is_refused(tmp_path, cap
         code, stderr = cli(capsys, "bundle", "verify", b)
         assert code == 2 and message in stderr and stderr.count("\n") == 1
         with pytest.raises(UserError, match="untouched"):
-            flash(b, root, health_check=None)
+            flash(b, root, health_check=None, allow_unsigned=True)
         assert Layout(root).current_release() is None
 
 
@@ -238,7 +252,7 @@ def test_the_runtime_reads_the_release_it_verified(tmp_path):
 
 def test_a_tampered_copy_of_the_installed_release_is_refused(bundle, tmp_path):
     root = tmp_path / "robot"
-    rid = flash(bundle, root, health_check=None)["release"]
+    rid = flash(bundle, root, health_check=None, allow_unsigned=True)["release"]
     copy = tmp_path / "copy"
     shutil.copytree(bundle, copy)
     data = bytearray((copy / "stage2.onnx").read_bytes())
@@ -247,21 +261,21 @@ def test_a_tampered_copy_of_the_installed_release_is_refused(bundle, tmp_path):
     tar = pack_bundle(copy, tmp_path / "copy.tar")
     for source in (copy, tar):
         with pytest.raises(UserError, match=r"stage2.onnx: sha256 differs.*untouched") as err:
-            flash(source, root, health_check=None)
+            flash(source, root, health_check=None, allow_unsigned=True)
         assert str(source) in str(err.value)
     assert Layout(root).current_release() == rid and Layout(root).history() == [rid]
     assert not any(Layout(root).staging.iterdir())
     # the untampered bundle again: verified, the installed release stays current
-    assert flash(bundle, root, health_check=None)["release"] == rid
+    assert flash(bundle, root, health_check=None, allow_unsigned=True)["release"] == rid
 
 
 def test_a_damaged_installed_release_is_reported(bundle, tmp_path):
     root = tmp_path / "robot"
-    rid = flash(bundle, root, health_check=None)["release"]
+    rid = flash(bundle, root, health_check=None, allow_unsigned=True)["release"]
     (Layout(root).releases / rid / "map.npz").write_bytes(b"rot")
     with pytest.raises(UserError, match=r"map.npz: size 3 differs.*installed copy of release "
                                         rf"{rid} is damaged"):
-        flash(bundle, root, health_check=None)
+        flash(bundle, root, health_check=None, allow_unsigned=True)
 
 
 # ------------------------------------------------------------------ the model IO contract

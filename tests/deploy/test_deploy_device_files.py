@@ -106,7 +106,7 @@ def test_service_runs_with_memory_deny_write_execute(tmp_path):
                           [truth_xy(i) for i in range(n)], ["L2"] * n)
     config = tmp_path / "config.toml"
     config.write_text(f'[run]\nbundle = "{bundle}"\nsource = "{rec}"\nspeed = "max"\n'
-                      f'serial = "loop://"\nthreads = 2\n\n'
+                      f'serial = "loop://"\nthreads = 2\nallow_unsigned = true\n\n'
                       f'[logs]\ndirectory = "{tmp_path / "logs"}"\n')
     report = tmp_path / "report.json"
     proc = subprocess.run([sys.executable, "-c", MDWE_RUNNER, "service", "--config", str(config),

@@ -10,8 +10,10 @@ import pytest  # noqa: E402
 from edge_testkit import build_bundle, pano_image, truth_xy, write_recording  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 
+from proteus_edge.core.bundle import sign_bundle  # noqa: E402
 from proteus_edge.core.errors import UserError  # noqa: E402
 from proteus_edge.deploy import service  # noqa: E402
+from proteus_edge.deploy.flash import Layout, flash  # noqa: E402
 from proteus_edge.deploy.service import load_config, run_config  # noqa: E402
 from proteus_edge.edge.app import RunConfig  # noqa: E402
 
@@ -24,7 +26,8 @@ def _service(tmp_path, logs: str) -> tuple[subprocess.CompletedProcess, dict]:
     bundle = build_bundle(tmp_path / "bundle", [pano_image(i) for i in range(N)],
                           [truth_xy(i) for i in range(N)], ["L2"] * N)
     config = tmp_path / "config.toml"
-    config.write_text(f'[run]\nbundle = "{bundle}"\nsource = "{rec}"\nrate = 5\n\n'
+    config.write_text(f'[run]\nbundle = "{bundle}"\nsource = "{rec}"\nrate = 5\n'
+                      f'allow_unsigned = true\n\n'
                       f'[logs]\ndirectory = "{tmp_path / "logs"}"\n{logs}')
     proc = subprocess.run([sys.executable, "-m", "proteus_edge", "service", "--config",
                            str(config), "--json", str(tmp_path / "report.json")],
@@ -107,3 +110,74 @@ def test_a_bad_key_or_value_is_a_one_line_error_naming_it(tmp_path, text, messag
     with pytest.raises(UserError) as err:
         _run_config(tmp_path, text)
     assert message in str(err.value) and "\n" not in str(err.value)
+
+
+# ------------------------------------------------------------------ the boot check
+@pytest.fixture(scope="module")
+def two_releases(tmp_path_factory, fleet_key):
+    """Two signed bundles that localize (different maps, so different releases) and a
+    recording."""
+    d = tmp_path_factory.mktemp("boot")
+    out = []
+    for name, n in (("old", 6), ("new", 7)):
+        b = build_bundle(d / name, [pano_image(i) for i in range(n)],
+                         [truth_xy(i) for i in range(n)], ["L2"] * n)
+        sign_bundle(b, fleet_key[0])
+        out.append(b)
+    write_recording(d / "rec.mcap", n=6)
+    return out[0], out[1], d / "rec.mcap"
+
+
+def _boot(tmp_path, robot, rec) -> tuple[subprocess.CompletedProcess, dict]:
+    """`proteus-edge service` on the robot's `current`, its trust store by default."""
+    config = tmp_path / "config.toml"
+    config.write_text(f'[run]\nbundle = "{robot / "opt/proteus-edge/current"}"\n'
+                      f'source = "{rec}"\nspeed = "max"\n')
+    proc = subprocess.run([sys.executable, "-m", "proteus_edge", "service", "--config",
+                           str(config), "--json", str(tmp_path / "report.json")],
+                          capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PROTEUS_NO_PROGRESS="1"))
+    report = json.loads((tmp_path / "report.json").read_text()) if proc.returncode == 0 else {}
+    return proc, report
+
+
+def _flashed(robot, two_releases):
+    old, new, _ = two_releases
+    return (flash(old, robot, health_check=None)["release"],
+            flash(new, robot, health_check=None)["release"])
+
+
+def test_service_runs_current_from_the_robots_trust_store(tmp_path, robot, two_releases):
+    _, new = _flashed(robot, two_releases)
+    proc, report = _boot(tmp_path, robot, two_releases[2])
+    assert proc.returncode == 0, proc.stderr
+    assert report["bundle_id"] == new and report["boot"]["fallback"] is False
+    assert report["trust"]["key"] == "fleet"
+
+
+def test_service_falls_back_when_current_is_tampered(tmp_path, robot, two_releases):
+    old, new = _flashed(robot, two_releases)
+    (Layout(robot).releases / new / "calib.yaml").write_text("tampered\n")
+    proc, report = _boot(tmp_path, robot, two_releases[2])
+    assert proc.returncode == 0, proc.stderr
+    said = [l for l in proc.stderr.splitlines() if "last good release" in l]
+    assert len(said) == 1 and f"current release {new} is refused" in said[0]
+    assert report["bundle_id"] == old and report["boot"]["fallback"]
+    assert report["boot"]["refused"] == new and Layout(robot).current_release() == old
+
+
+def test_service_falls_back_from_a_pending_release(tmp_path, robot, two_releases,
+                                                   paused_flash):
+    old_b, new_b, rec = two_releases
+    old = flash(old_b, robot, health_check=None)["release"]
+    proc = paused_flash(new_b, robot, "health", "--no-health-check")
+    proc.kill()                               # a power cut during the health check
+    proc.wait()
+    assert Layout(robot).state()["pending"]["previous"] == old
+    run, report = _boot(tmp_path, robot, rec)
+    assert run.returncode == 0, run.stderr
+    assert "left pending by a flash that did not finish" in run.stderr
+    assert report["bundle_id"] == old and report["boot"]["switched"]
+    state = Layout(robot).state()
+    assert state["pending"] is None and state["events"][-1]["event"] == "boot-fallback"
+    assert Layout(robot).current_release() == old

@@ -1,6 +1,8 @@
 """Flashing over SSH against a real sshd on 127.0.0.1 (and ::1) with a throwaway key."""
 import getpass
+import os
 import re
+import shlex
 import shutil
 import socket
 import subprocess
@@ -13,7 +15,8 @@ import pytest
 
 from proteus_edge.deploy.flash import Layout
 from proteus_edge.core.bundle import generate_keypair, pack_bundle, sign_bundle
-from proteus_edge.deploy.remote import SshHost, flash_remote, parse_host
+from proteus_edge.deploy.remote import SshHost, flash_remote, parse_host, trust_remote
+from proteus_edge.deploy.trust import add_key
 from proteus_edge.core.errors import UserError
 
 SSHD = shutil.which("sshd") or "/usr/sbin/sshd"
@@ -119,7 +122,11 @@ def no_local_rsync(tmp_path, monkeypatch):
     assert shutil.which("rsync") is None
 
 
-REMOTE_CMD = f"{sys.executable} -m proteus_edge"
+# The robot runs the proteus-edge under test: this interpreter, with its PYTHONPATH (an ssh
+# session does not inherit the environment).
+REMOTE_CMD = shlex.join(([shutil.which("env"), f"PYTHONPATH={os.environ['PYTHONPATH']}"]
+                         if os.environ.get("PYTHONPATH") else [])
+                        + [sys.executable, "-m", "proteus_edge"])
 
 
 def test_parse_host():
@@ -159,9 +166,18 @@ def test_host_that_reads_as_an_option_is_refused_before_ssh(tmp_path, bundles):
     assert not marker.exists()
 
 
-def test_flash_over_ssh_then_tampered_then_rollback(sshd, tmp_path, bundles, release_tag):
+def test_flash_over_ssh_then_tampered_then_rollback(sshd, tmp_path, bundles, release_tag,
+                                                   fleet_key):
     host, options = sshd.host(), sshd.options
     root = tmp_path / "remote-root"
+    with pytest.raises(UserError, match=r"on .*: no trusted key in .*trust add fleet.pub"):
+        flash_remote(bundles("early"), host, str(root), remote_cmd=REMOTE_CMD,
+                     ssh_options=options, health_check=False)
+    added = trust_remote("add", host, str(root), key=fleet_key[1], remote_cmd=REMOTE_CMD,
+                         ssh_options=options)
+    assert added["added"] and added["name"] == "fleet" and added["host"] == host
+    listed = trust_remote("list", host, str(root), remote_cmd=REMOTE_CMD, ssh_options=options)
+    assert [k["fingerprint"] for k in listed["keys"]] == [added["fingerprint"]]
     first = flash_remote(bundles("one"), host, str(root), remote_cmd=REMOTE_CMD,
                          ssh_options=options, health_check=False)
     second = flash_remote(bundles("two"), host, str(root), remote_cmd=REMOTE_CMD,
@@ -175,9 +191,14 @@ def test_flash_over_ssh_then_tampered_then_rollback(sshd, tmp_path, bundles, rel
     assert release_tag(root) == "two"
     assert not any((root / "opt/proteus-edge/.incoming").iterdir())   # copies cleaned up
     back = flash_remote(None, host, str(root), rollback=True, remote_cmd=REMOTE_CMD,
-                        ssh_options=options)
+                        ssh_options=options, health_check=False)
     assert back["current"] == first["release"] and release_tag(root) == "one"
     assert Layout(root).history()[-1] == first["release"]
+    assert Layout(root).state()["events"][-1]["event"] == "rollback"
+    removed = trust_remote("remove", host, str(root), name="fleet", remote_cmd=REMOTE_CMD,
+                           ssh_options=options)
+    assert removed["name"] == "fleet"
+    assert not (root / "etc/proteus-edge/trusted/fleet.pub").exists()
 
 
 def test_unreachable_host_is_one_clear_error(tmp_path, bundles):
@@ -194,12 +215,14 @@ def _signed_tar(tmp_path: Path, bundles, tag: str) -> tuple[Path, Path]:
 
 
 def test_scp_fallback_flashes_a_tar_and_its_key(sshd, no_local_rsync, tmp_path, bundles,
-                                                 release_tag):
+                                                 release_tag, fleet_key):
     tar, pub = _signed_tar(tmp_path, bundles, "tarred")
     root = tmp_path / "remote-root"
     report = flash_remote(tar, sshd.host(), str(root), key=pub, remote_cmd=REMOTE_CMD,
                           ssh_options=sshd.options, health_check=False)
     assert release_tag(root) == "tarred" and report["host"] == sshd.host()
+    assert report["trust"]["key"] == "tarred"          # --key replaced the (empty) store
+    add_key(root, fleet_key[1])
     # A directory bundle goes file by file into the folder made for it.
     flash_remote(bundles("folder"), sshd.host(), str(root), remote_cmd=REMOTE_CMD,
                  ssh_options=sshd.options, health_check=False)
@@ -220,11 +243,12 @@ def test_scp_fallback_when_the_robot_has_no_rsync(sshd, tmp_path, bundles, relea
     assert release_tag(root) == "no-rsync"
 
 
-def test_flash_over_ipv6_loopback(sshd, tmp_path, bundles, release_tag, request):
+def test_flash_over_ipv6_loopback(sshd, tmp_path, bundles, release_tag, request, fleet_key):
     if not sshd.ipv6:
         pytest.skip("no IPv6 loopback (::1) on this machine")
     host = sshd.host(address="::1")
     root = tmp_path / "remote-root"
+    add_key(root, fleet_key[1])
     flash_remote(bundles("v6-rsync"), host, str(root), remote_cmd=REMOTE_CMD,
                  ssh_options=sshd.options, health_check=False)
     assert release_tag(root) == "v6-rsync"

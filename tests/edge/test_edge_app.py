@@ -32,7 +32,7 @@ def test_run_returns_the_report_and_writes_log_and_json(scene, tmp_path, monkeyp
     log, out = tmp_path / "run.mcap", tmp_path / "report.json"
     before = signal.getsignal(signal.SIGTERM)
     report = run(RunConfig(bundle=bundle, source=str(rec), speed="max", log=log, json=out,
-                           max_frames=N - 2))
+                           max_frames=N - 2, allow_unsigned=True))
     assert report["processed"] == N - 2 and report["failed"] == 0
     assert report["speed"] == "max" and report["bundle"] == str(bundle)
     assert report["accuracy"]["L2"]["frames"] == N - 2 and report["deck_accuracy"] == 1.0
@@ -53,7 +53,8 @@ def test_run_from_another_thread_leaves_signals_alone(scene, monkeypatch):
     rec, bundle = scene
     result = {}
     thread = threading.Thread(target=lambda: result.update(run(RunConfig(
-        bundle=str(bundle), source=str(rec), speed="max", rate=10, threads=2))))
+        bundle=str(bundle), source=str(rec), speed="max", rate=10, threads=2,
+        allow_unsigned=True))))
     thread.start()
     thread.join(60)
     assert result["processed"] == N and result["rate_hz"] == 10 and result["threads"] == 2

@@ -32,7 +32,7 @@ def scene(tmp_path_factory):
 
 
 def _run(args, **kw):
-    return subprocess.run([sys.executable, "-m", "proteus_edge", "run", *args],
+    return subprocess.run([sys.executable, "-m", "proteus_edge", "run", "--allow-unsigned", *args],
                           capture_output=True, text=True, timeout=120,
                           env=dict(os.environ, PROTEUS_NO_PROGRESS="1"), **kw)
 
@@ -129,7 +129,8 @@ def test_a_signal_stops_cleanly_with_a_finished_log(scene, tmp_path, signum):
     write_recording(long, n=100, period_ns=100_000_000)    # 10 s at real time
     log, report = tmp_path / "t.mcap", tmp_path / "t.json"
     proc = subprocess.Popen([sys.executable, "-m", "proteus_edge", "run", "--bundle", str(bundle),
-                             "--source", str(long), "--log", str(log), "--json", str(report)],
+                             "--source", str(long), "--log", str(log), "--json", str(report),
+                             "--allow-unsigned"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(3.0)
     proc.send_signal(signum)

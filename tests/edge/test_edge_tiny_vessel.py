@@ -48,7 +48,7 @@ def test_tiny_vessel_replay_through_a_pty(tiny, tmp_path):
         result = subprocess.run(
             [sys.executable, "-m", "proteus_edge", "run", "--bundle", str(bundle), "--source",
              str(out / "recordings" / "inspect_01.mcap"), "--speed", "max", "--serial",
-             far_end.path, "--log", str(log), "--json", str(report)],
+             far_end.path, "--log", str(log), "--json", str(report), "--allow-unsigned"],
             capture_output=True, text=True, timeout=300,
             env=dict(os.environ, PROTEUS_NO_PROGRESS="1"))
     assert result.returncode == 0, result.stderr

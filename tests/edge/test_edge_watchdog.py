@@ -21,7 +21,7 @@ def test_runtime_notifies_ready_watchdog_and_stopping(tmp_path):
     server.settimeout(0.5)
     env = dict(os.environ, NOTIFY_SOCKET=str(sock_path), WATCHDOG_USEC="1600000")
     proc = subprocess.Popen([sys.executable, "-m", "proteus_edge", "run", "--bundle", str(bundle),
-                             "--source", str(rec), "--speed", "1"], env=env,
+                             "--source", str(rec), "--speed", "1", "--allow-unsigned"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     messages, stamps = [], []
     deadline = time.monotonic() + 60

@@ -40,9 +40,11 @@ def two_exports(tiny_xhz, tiny_models, tmp_path_factory):
     for k in range(2):
         root = tmp_path_factory.mktemp(f"build{k}")
         # Tolerances off: the fixture's models are untrained, only the bytes are judged.
+        # The same release number: by default it is the export's time, which grows.
         report = export(ExportConfig(models=_models_with_weights(tiny_models, root),
                                      data=tiny_xhz, out=root / "bundle", calib_images=16,
-                                     tol_r1=100, tol_s2_pct=1e9, tar=root / "bundle.tar"))
+                                     tol_r1=100, tol_s2_pct=1e9, tar=root / "bundle.tar",
+                                     release=7))
         runs.append((root, report))
     return runs
 
@@ -58,6 +60,7 @@ def test_export_is_reproducible(two_exports, tiny_xhz):
     # What export writes passes the manifest schema and the contract, as a folder and packed.
     root = two_exports[0][0]
     loaded = load_bundle(root / "bundle", contract=True)
+    assert loaded.release == 7
     with opened_bundle(root / "bundle.tar", contract=True) as packed:
         assert packed.id == loaded.id
     # The manifest carries the survey's deck exits for the edge tracker. The fixture's scenes

@@ -10,7 +10,8 @@ pose is worth more than an old one). A write that times out or fails closes the 
 thread reopens it in the background every `reopen_s` while localization goes on; every change of
 link state is reported through `on_link_change`. A heartbeat goes out at 1 Hz whatever the
 localizer state. Inbound commands (reset history, deck hint, set rate) are decoded and handed to
-the runtime through `poll_commands()`.
+the runtime through `poll_commands()`: at most `command_rate` a second (a storm beyond it is
+dropped and counted, unanswered), in a bounded queue whose overflow is counted too.
 """
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ log = logging.getLogger("proteus_edge.edge.serial_out")
 class SerialFeed:
     def __init__(self, url: str, queue_frames: int = 32, heartbeat_s: float = 1.0,
                  reopen_s: float = 0.5, write_timeout_s: float = 0.2,
-                 software_version: str = "", bundle_version: str = "", on_link_change=None):
+                 software_version: str = "", bundle_version: str = "", on_link_change=None,
+                 command_rate: int = 20):
         self.url = url
         self.port_name, self.baud = parse_serial_url(url)
         self.protocol = protocol
@@ -46,6 +48,8 @@ class SerialFeed:
         self._queue_frames = queue_frames
         self._cond = threading.Condition()
         self._commands: collections.deque = collections.deque(maxlen=64)
+        self.command_rate = command_rate
+        self._command_times: collections.deque = collections.deque()
         self._decoder = self.protocol.StreamDecoder()
         self._port = None
         self._stop = False
@@ -54,7 +58,8 @@ class SerialFeed:
         self._ever_open = False
         self.stats = {"frames_queued": 0, "frames_sent": 0, "bytes_sent": 0,
                       "frames_dropped": 0, "heartbeats": 0, "reconnects": 0,
-                      "write_errors": 0, "commands": 0}
+                      "write_errors": 0, "commands": 0, "commands_rate_limited": 0,
+                      "commands_dropped": 0}
         self._thread = threading.Thread(target=self._run, name="serial-feed", daemon=True)
         self._thread.start()
 
@@ -86,6 +91,13 @@ class SerialFeed:
             pose = p.Pose(t_us=t_us, x=x, y=y, deck=deck, heading_deg=heading_deg,
                           confidence=confidence, status=status, latency_ms=latency_ms)
         self.send(pose)
+
+    def max_pose_rate_hz(self) -> float:
+        """The highest POSE rate the line carries beside the heartbeat (8N1: 10 bits a byte)."""
+        p = self.protocol
+        pose = len(p.encode(p.Pose(t_us=0, x=0.0, y=0.0, deck=0), 0))
+        heartbeat = len(p.encode(p.Heartbeat(0, p.State.TRACKING, "", ""), 0))
+        return max(0.0, self.baud / 10.0 - heartbeat / self.heartbeat_s) / pose
 
     def poll_commands(self) -> list:
         out = []
@@ -176,9 +188,19 @@ class SerialFeed:
             return
         if not data:
             return
+        now = time.monotonic()
+        times = self._command_times
         for msg in self._decoder.feed(data):
             if int(msg.TYPE) in self.protocol.COMMAND_TYPES:
                 self.stats["commands"] += 1
+                while times and now - times[0] >= 1.0:
+                    times.popleft()
+                if len(times) >= self.command_rate:
+                    self.stats["commands_rate_limited"] += 1
+                    continue
+                times.append(now)
+                if len(self._commands) == self._commands.maxlen:
+                    self.stats["commands_dropped"] += 1     # the oldest goes
                 self._commands.append(msg)
 
     def _heartbeat(self) -> bytes:

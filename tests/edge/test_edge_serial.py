@@ -154,6 +154,40 @@ def test_inbound_commands_are_decoded_for_the_runtime():
     assert commands[0].seq == 40
 
 
+@pytest.mark.parametrize("rate, sent, taken, limited, dropped", [
+    (20, 200, 20, 180, 0),        # a storm: 20 a second are taken, the rest dropped, counted
+    (1000, 100, 64, 0, 36),       # under the limit but never polled: the queue keeps 64
+])
+def test_inbound_commands_are_rate_limited_and_queue_drops_counted(rate, sent, taken, limited,
+                                                                   dropped):
+    master, slave, path = _pty()
+    feed = SerialFeed(path, command_rate=rate)
+    try:
+        assert _wait(lambda: feed.link == "open", 2.0)
+        enc = protocol.Encoder()
+        os.write(master, b"".join(enc.encode(protocol.ResetHistory()) for _ in range(sent)))
+        assert _wait(lambda: feed.stats["commands"] == sent, 3.0)
+        commands = feed.poll_commands()
+    finally:
+        feed.close()
+        os.close(master)
+        os.close(slave)
+    assert len(commands) == taken
+    assert feed.stats["commands_rate_limited"] == limited
+    assert feed.stats["commands_dropped"] == dropped
+
+
+@pytest.mark.parametrize("baud", [9600, 115200])
+def test_the_pose_rate_a_line_carries(baud):
+    """(baud / 10 bits - a 47-byte heartbeat a second) / 33-byte POSE frames (PROTOCOL.md's
+    sizes): 27.7 Hz at 9600 baud."""
+    feed = SerialFeed(f"loop://@{baud}")
+    try:
+        assert feed.max_pose_rate_hz() == pytest.approx((baud / 10 - 47) / 33)
+    finally:
+        feed.close(flush_s=0.0)
+
+
 def test_loop_url_round_trip():
     feed = SerialFeed("loop://", heartbeat_s=10.0)
     try:

@@ -7,6 +7,7 @@ this process (so systemd's notify socket and watchdog reach the main PID, as
 `NotifyAccess=main` wants)."""
 from __future__ import annotations
 
+import logging
 import threading
 import time
 import typing
@@ -22,12 +23,16 @@ except ImportError:  # Python 3.10
 from proteus_edge.core.errors import UserError
 from proteus_edge.deploy.retention import RetentionPolicy, enforce
 from proteus_edge.edge.app import RunConfig, run
-from proteus_edge.edge.mcap_log import McapLog
+from proteus_edge.edge.mcap_log import McapLog, write_error
+
+log = logging.getLogger("proteus_edge.deploy.service")
 
 
 class RotatingLog:
     """The run log (edge.mcap_log.McapLog) split into files by size and age; every file is a
-    complete MCAP. Retention runs after each rotation and never touches the open file."""
+    complete MCAP. Retention runs after each rotation and never touches the open file. Like
+    McapLog, it turns itself off when the log cannot be written (disk full, its directory
+    removed): `error` says why, and the run goes on without it."""
 
     def __init__(self, directory: Path, policy: RetentionPolicy, thumbnails: bool = False):
         self.directory, self.policy, self.thumbnails = Path(directory), policy, thumbnails
@@ -36,6 +41,7 @@ class RotatingLog:
         self.files: list[Path] = []
         self.removed: list[Path] = []
         self.messages_before = 0
+        self._error: str | None = None
         self._open()
 
     def _open(self) -> None:
@@ -54,6 +60,10 @@ class RotatingLog:
             self._open()
 
     @property
+    def error(self) -> str | None:
+        return self._error or self.current.error
+
+    @property
     def path(self) -> Path:
         return self.current.path
 
@@ -63,13 +73,22 @@ class RotatingLog:
 
     def tick(self) -> None:
         with self._lock:
-            self.current.tick()
-            self._rotate_if_due()
+            if self.error is not None:
+                return
+            try:
+                self.current.tick()
+                self._rotate_if_due()
+            except (OSError, UserError) as exc:
+                self._error = write_error(exc)
+                self.current.close()
+                log.warning("log directory %s: %s; logging is off, localization goes on",
+                            self.directory, self._error)
 
     def _forward(name):
         def call(self, *args, **kwargs):
             with self._lock:     # never write into a file that is being closed
-                return getattr(self.current, name)(*args, **kwargs)
+                if self._error is None:
+                    return getattr(self.current, name)(*args, **kwargs)
         return call
 
     pose = _forward("pose")

@@ -57,8 +57,10 @@ def run(config: RunConfig, log_writer=None) -> dict:
     """Localize every frame of `config.source` until it ends, `max_frames`, or SIGINT/SIGTERM
     (handled when called from the main thread); returns the report (also written to
     `config.json`). `log_writer` replaces `config.log` (the service's rotating log) and is
-    closed at the end, after a failed start too, like the log this opens."""
-    source = runtime = None
+    closed at the end, after a failed start too, like the log this opens. A run the runtime
+    ends with an error (a recording it refuses, frame after frame failing) still writes its
+    report, with `error`, and then raises that UserError."""
+    source = runtime = failed = None
     try:
         config.check()
         speed = parse_speed(config.speed)
@@ -82,7 +84,10 @@ def run(config: RunConfig, log_writer=None) -> dict:
                 runtime.on_frame = lambda est: bar.update(
                     completed=source.stats.frames,
                     status=f"{est.status} {est.deck} ({est.x:.1f}, {est.y:.1f})")
-                runtime.run()
+                try:
+                    runtime.run()
+                except UserError as exc:
+                    failed = exc
             runtime.notifier.stopping()
     finally:   # also after a failed start; the log last, it records the serial link closing
         outputs = [source] + ([runtime.serial, runtime.mavlink] if runtime else []) + [log_writer]
@@ -90,7 +95,11 @@ def run(config: RunConfig, log_writer=None) -> dict:
             if output is not None:
                 output.close()
     report = runtime.report()
+    if failed is not None:
+        report["error"] = str(failed)
     write_json(config.json, report)
+    if failed is not None:
+        raise failed
     return report
 
 
@@ -113,9 +122,10 @@ def _mavlink(url: str | None, bundle):
 
 
 class _stopped_by_signals:
-    """SIGINT and SIGTERM set `stop` for the duration (the loop ends, outputs are closed);
-    the previous handlers come back after. Signals reach only the main thread's handlers, so
-    elsewhere this does nothing."""
+    """SIGINT and SIGTERM set `stop` for the duration (the loop ends, outputs are closed), and
+    SIGXFSZ is ignored (a file-size limit then fails the log's write, which turns the log off,
+    instead of killing the localizer); the previous handlers come back after. Signals reach
+    only the main thread's handlers, so elsewhere this does nothing."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -125,6 +135,7 @@ class _stopped_by_signals:
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
             self.old = {s: signal.signal(s, lambda *_: self.stop.set()) for s in self.SIGNALS}
+            self.old[signal.SIGXFSZ] = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         return self
 
     def __exit__(self, *exc) -> bool:
@@ -140,8 +151,13 @@ def summary(report: dict) -> str:
     ok = report["accuracy_by_status"].get("ok")
     if ok:
         acc += f"; sent as ok: mean {ok['mean_m']:.2f} m max {ok['max_m']:.2f} m"
+    faults = report["camera"]["faults"]
     return (f"processed {report['processed']} frames in {report['wall_s']:.1f} s "
             f"(dropped {report['dropped_stale']} stale, "
             f"{report['source_stats']['decode_failures']} undecodable, {report['failed']} "
-            f"failed); status {report['status']}; e2e p50 {report['e2e_p50_ms'] or 0:.1f} ms "
+            f"failed, {report['frame_errors']} errors)"
+            + (f"; camera lost {faults}x, {report['camera']['reopens']} reopened" if faults
+               else "")
+            + (f"; log off: {report['log_error']}" if report.get("log_error") else "")
+            + f"; status {report['status']}; e2e p50 {report['e2e_p50_ms'] or 0:.1f} ms "
             f"p99 {report['e2e_p99_ms'] or 0:.1f} ms" + (f"; {acc}" if acc else ""))

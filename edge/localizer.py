@@ -17,7 +17,9 @@ are the previous frame and the one before it:
     ref_positions [1,3,2] = [map position, estimate(t-1), estimate(t-2)]   (normalized)
     azimuths      [1,4]   = [y_q, y_r1 (map crop yaw), y(t-1), y(t-2)]     (degrees)
 Before the track holds two frames the output is the stage-1 (retrieved) position, 'coarse'; a
-frame that disagrees with the track is at best 'coarse'.
+frame that disagrees with the track is at best 'coarse'. A frame whose stage-1 output or
+similarities are not finite is 'lost' with no position (and restarts the track): a NaN ranks
+anywhere, so its "nearest" map row would be arbitrary.
 """
 from __future__ import annotations
 
@@ -379,6 +381,9 @@ class Localizer:
         else:
             q = desc[0].astype(np.float32, copy=False)
             np.dot(self.descriptors, q / max(float(np.linalg.norm(q)), 1e-12), out=self._sims)
+        if not (np.isfinite(desc).all() and np.isfinite(feat).all() and
+                np.isfinite(self._sims).all()):
+            return self._unusable(frame, azimuth, len(views), t0, t1, t2)
         top, top_sims = top_k(self._sims, cfg.top_k)
         t3 = time.perf_counter()
 
@@ -438,6 +443,21 @@ class Localizer:
                         "stage2": stage2_ms if stage2_ms is not None else 0.0,
                         "decide": (t4 - t3) * 1e3 - (stage2_ms or 0.0),
                         "localize": (t4 - t0) * 1e3})
+
+    def _unusable(self, frame, azimuth: float, views: int, t0: float, t1: float,
+                  t2: float) -> Estimate:
+        """The estimate of a frame stage 1 gave non-finite output for: lost, no position."""
+        self._last_t_ns = frame.t_ns
+        self.tracker.reset()
+        deck = self.tracker.held_deck
+        t3 = time.perf_counter()
+        return Estimate(
+            x=math.nan, y=math.nan, deck=self._deck_names.get(deck), deck_index=deck,
+            status="lost", confidence=0.0, reference_id="", reference_index=-1,
+            similarity=math.nan, azimuth_deg=float(azimuth), views=views,
+            latency_ms={"crop": (t1 - t0) * 1e3, "stage1": (t2 - t1) * 1e3,
+                        "retrieval": (t3 - t2) * 1e3, "stage2": 0.0, "decide": 0.0,
+                        "localize": (t3 - t0) * 1e3})
 
     def _calibrated_confidence(self, m: dict, ref: int, top_sims: np.ndarray, position,
                                history) -> float:

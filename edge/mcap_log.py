@@ -14,6 +14,10 @@ Crash safety: messages go into chunks (zstd, CRC-32 of each chunk) that are clos
 to the file when they reach `chunk_bytes` OR when `chunk_seconds` have passed since the chunk's
 first message, so a process killed with SIGKILL loses at most about one second. The summary
 and footer are written by `close()`; `recover()` rewrites a log that never got them.
+
+A log that cannot be written any more (disk full, a file-size limit) turns itself off: `error`
+says why, one warning goes to stderr, and every later call does nothing, so localization and
+the serial feed go on without it.
 """
 from __future__ import annotations
 
@@ -68,6 +72,16 @@ def _yaw_quaternion(heading_deg: float | None):
     return 0.0, 0.0, math.sin(half), math.cos(half)
 
 
+def write_error(exc: Exception) -> str:
+    """One line for a failed write: 'No space left on device (ENOSPC)'."""
+    if isinstance(exc, OSError) and exc.errno is not None:
+        import errno  # noqa: PLC0415
+
+        name = errno.errorcode.get(exc.errno, str(exc.errno))
+        return f"{exc.strerror or os.strerror(exc.errno)} ({name})"
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
 class McapLog:
     """Thread-safe writer of the run log. `close()` finalizes it (summary, footer)."""
 
@@ -88,6 +102,7 @@ class McapLog:
         self._seq: dict[int, int] = {}
         self.messages = 0
         self.closed = False
+        self.error: str | None = None      # why the log turned itself off
         self._PoseInFrame = PoseInFrame
         self._CompressedImage = CompressedImage
 
@@ -106,7 +121,21 @@ class McapLog:
                                                _schema_bytes(CompressedImage))
             self._ch[topics.THUMBNAIL] = self._writer.register_channel(
                 topics.THUMBNAIL, "protobuf", sid)
-        self._writer.flush()   # header, schemas and channels reach the disk at once
+        try:
+            self._writer.flush()   # header, schemas and channels reach the disk at once
+        except (OSError, ValueError) as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: Exception) -> None:
+        """Stop writing for good; the run goes on without a log. Called with the lock held."""
+        self.error = write_error(exc)
+        self.closed = True
+        try:
+            self._fh.close()
+        except (OSError, ValueError):   # flushing what is buffered fails the same way
+            pass
+        log.warning("log %s: cannot write (%s); logging is off, localization goes on",
+                    self.path, self.error)
 
     # ---------------------------------------------------------------- writing
     def _add(self, topic: str, t_ns: int, data: bytes) -> None:
@@ -116,13 +145,16 @@ class McapLog:
             ch = self._ch[topic]
             seq = self._seq.get(ch, 0)
             self._seq[ch] = seq + 1
-            self._writer.add_message(ch, int(t_ns), data, int(t_ns), sequence=seq)
-            self.messages += 1
-            now = time.monotonic()
-            if self._chunk_started is None:
-                self._chunk_started = now
-            elif now - self._chunk_started >= self.chunk_seconds:
-                self._flush_locked()
+            try:
+                self._writer.add_message(ch, int(t_ns), data, int(t_ns), sequence=seq)
+                self.messages += 1
+                now = time.monotonic()
+                if self._chunk_started is None:
+                    self._chunk_started = now
+                elif now - self._chunk_started >= self.chunk_seconds:
+                    self._flush_locked()
+            except (OSError, ValueError) as exc:
+                self._fail(exc)
 
     def _flush_locked(self) -> None:
         self._writer.flush()          # closes the chunk (with its CRC) and writes it out
@@ -133,7 +165,10 @@ class McapLog:
         with self._lock:
             if not self.closed and self._chunk_started is not None and \
                     time.monotonic() - self._chunk_started >= self.chunk_seconds:
-                self._flush_locked()
+                try:
+                    self._flush_locked()
+                except (OSError, ValueError) as exc:
+                    self._fail(exc)
 
     def pose(self, t_ns: int, x: float, y: float, heading_deg: float | None = None,
              topic: str = topics.EST_POSE, z: float = 0.0) -> None:
@@ -166,11 +201,14 @@ class McapLog:
         with self._lock:
             if self.closed:
                 return
+            try:
+                self._writer.finish()
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+                self._fh.close()
+            except (OSError, ValueError) as exc:
+                self._fail(exc)
             self.closed = True
-            self._writer.finish()
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-            self._fh.close()
 
 
 def _json_default(obj):

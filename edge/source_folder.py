@@ -14,7 +14,7 @@ from typing import Iterator
 import numpy as np
 
 from proteus_edge.core.xhz import XHZDataset
-from proteus_edge.edge.sources import Frame, FrameSource, GroundTruth, decode_image
+from proteus_edge.edge.sources import Frame, FrameSource, GroundTruth, ImageRefused, decode_image
 from proteus_edge.core.errors import UserError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -87,7 +87,12 @@ class FolderSource(FrameSource):
             except OSError as exc:
                 self.failed(str(path), f"cannot read ({exc.strerror})")
                 continue
-            image, factor = decode_image(data, self.min_pano_width, panorama=(kind == "pano"))
+            try:
+                image, factor = decode_image(data, self.min_pano_width,
+                                             panorama=(kind == "pano"))
+            except ImageRefused as exc:
+                self.failed(str(path), str(exc))
+                continue
             if image is None:
                 self.failed(str(path), "image cannot be decoded")
                 continue

@@ -3,24 +3,21 @@
 `v4l2:/dev/video0` (or `/dev/video0`) opens a live camera (not paced, timestamps from the
 monotonic clock); `file.mp4` replays a video file at its frame rate (paced like any recording).
 A frame is a panorama when it is 2:1 (an equirect camera or video), else a perspective image.
-A camera that stops delivering is retried; a gap longer than a second is counted.
+A live camera whose reads fail is polled until `silent_s` (sources.py) has passed without a
+frame, then it is lost and the runtime reopens it (`reopen`), however long it stays away.
 """
 from __future__ import annotations
 
-import logging
 import os
 import time
 from typing import Iterator
 
 import cv2
 
-from proteus_edge.edge.sources import Frame, FrameSource
+from proteus_edge.edge.sources import CameraLost, Frame, FrameSource
 from proteus_edge.core.errors import UserError
 
-log = logging.getLogger("proteus_edge.edge.source_v4l2")
-
-GAP_S = 1.0              # no frame for this long counts as a camera gap
-GIVE_UP_S = 10.0         # a live camera silent this long ends the source
+READ_TIMEOUT_MS = 1000   # a live read waits this long for a frame (OpenCV's default is 10 s)
 
 
 def _is_pano(image) -> bool:
@@ -36,20 +33,33 @@ class VideoSource(FrameSource):
 
         self.device = device
         self.live = live
-        api = cv2.CAP_V4L2 if live else cv2.CAP_ANY
-        self.capture = cv2.VideoCapture(device, api)
-        if not self.capture.isOpened():
-            what = "camera" if live else "video file"
-            raise UserError(f"--source {spec}: cannot open the {what} {device} "
-                            + ("(is it plugged in, and are you in the 'video' group?)" if live
-                               else "(missing, or a codec OpenCV cannot read)"))
+        self.capture = None
+        self._open(spec)
         fps = self.capture.get(cv2.CAP_PROP_FPS)
         self.fps = fps if fps and fps > 0 else 30.0
+        self.index = 0
+
+    def _open(self, spec: str) -> None:
+        if self.live:
+            self.capture = cv2.VideoCapture(self.device, cv2.CAP_V4L2)
+            timeout = getattr(cv2, "CAP_PROP_READ_TIMEOUT_MSEC", None)
+            if timeout is not None and self.capture.isOpened():
+                self.capture.set(timeout, READ_TIMEOUT_MS)    # unsupported: the 10 s default
+        else:
+            self.capture = cv2.VideoCapture(self.device, cv2.CAP_ANY)
+        if not self.capture.isOpened():
+            what = "camera" if self.live else "video file"
+            raise UserError(f"--source {spec}: cannot open the {what} {self.device} "
+                            + ("(is it plugged in, and are you in the 'video' group?)"
+                               if self.live else "(missing, or a codec OpenCV cannot read)"))
+
+    def reopen(self) -> None:
+        self._release()
+        if not os.path.exists(self.device):
+            raise CameraLost(f"{self.device} is not there (unplugged?)")
+        self._open(self.spec)
 
     def _frames(self) -> Iterator[Frame]:
-        index = 0
-        last_ok = time.monotonic()
-        in_gap = False
         while not self._closed:
             ok, image = self.capture.read()
             if not ok or image is None:
@@ -59,21 +69,16 @@ class VideoSource(FrameSource):
                     total = self.capture.get(cv2.CAP_PROP_FRAME_COUNT)
                     if total > 0 and pos < total - 1:
                         self.failed(f"{self.device} frame {int(pos)}", "cannot be decoded")
-                        index += 1
+                        self.index += 1
                         continue
                     return
-                silent = time.monotonic() - last_ok
-                if silent > GAP_S and not in_gap:
-                    in_gap = True
-                    self.stats.gaps += 1
-                    log.warning("%s: no frame for %.1f s", self.device, silent)
-                if silent > GIVE_UP_S:
-                    self.stats.notes.append(f"{self.device} silent for {silent:.0f} s; stopped")
-                    return
+                if not os.path.exists(self.device):
+                    raise CameraLost(f"{self.device} is gone (unplugged?)")
                 time.sleep(0.05)
+                yield None                # nothing this time: the base class times the silence
                 continue
-            last_ok = time.monotonic()
-            in_gap = False
+            index = self.index
+            self.index += 1
             if self.live:
                 t_ns = time.monotonic_ns()
             else:
@@ -81,14 +86,17 @@ class VideoSource(FrameSource):
                 t_ns = int(msec * 1e6) if msec and msec > 0 else int(index * 1e9 / self.fps)
             yield Frame(t_ns, image, "pano" if _is_pano(image) else "perspective", None, None,
                         source_id=f"{self.device}#{index}")
-            index += 1
+
+    def _release(self) -> None:
+        try:
+            if self.capture is not None:
+                self.capture.release()
+        except Exception:
+            pass
 
     def close(self) -> None:
         super().close()
-        try:
-            self.capture.release()
-        except Exception:
-            pass
+        self._release()
 
 
 def create(spec: str, speed=1.0, min_pano_width=None) -> VideoSource:

@@ -11,7 +11,12 @@
 
 Every source yields `Frame`s. Recordings are paced on the monotonic clock (`Pacer`: real time,
 ×N, or as fast as possible); live cameras are not. A frame that cannot be decoded is logged,
-counted in `stats` and skipped.
+counted in `stats` and skipped; an image whose header declares more than `MAX_PIXELS` is refused
+before it is decoded.
+
+A recording that ends ends the run. A live camera never ends: one that vanishes (its read
+raises), stops, or stays silent for `silent_s` raises `CameraLost`, and the runtime reopens it
+(`reopen()`) with backoff while the run goes on.
 """
 from __future__ import annotations
 
@@ -31,6 +36,8 @@ from proteus_edge.core.errors import UserError
 
 log = logging.getLogger("proteus_edge.edge.sources")
 
+MAX_PIXELS = 50_000_000       # an image header declaring more is refused (8K panoramas are 30 Mpx)
+MAX_PACED_GAP_S = 60.0        # a recording's time jumping further ahead restarts the pacing
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v", ".webm", ".mjpeg", ".mjpg", ".h264")
 
 
@@ -67,20 +74,28 @@ class Frame:
 class SourceStats:
     frames: int = 0                # frames yielded
     decode_failures: int = 0       # frames skipped because they could not be decoded
-    gaps: int = 0                  # camera gaps (no frame for far longer than the frame period)
+    bad_messages: int = 0          # recording messages (ground truth) that were unusable, skipped
     truncated: bool = False        # an MCAP recording ended mid-record (unfinished file)
     notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {"frames": self.frames, "decode_failures": self.decode_failures,
-                "gaps": self.gaps, "truncated": self.truncated, "notes": self.notes[-20:]}
+                "bad_messages": self.bad_messages, "truncated": self.truncated,
+                "notes": self.notes[-20:]}
+
+
+class CameraLost(Exception):
+    """A live camera vanished or went silent; the runtime reopens it (`FrameSource.reopen`)."""
 
 
 class FrameSource:
-    """Base class. Subclasses implement `_frames()`; `live` sources are not paced."""
+    """Base class. Subclasses implement `_frames()`; `live` sources are not paced. A live
+    source's `_frames()` yields None when it polled the device and got nothing (so silence is
+    seen), and implements `reopen()`."""
 
     live = False
     name = "source"
+    silent_s = 3.0                 # a live camera without a frame this long is lost
 
     def __init__(self, spec: str, speed: float | None = 1.0, min_pano_width: int | None = None):
         self.spec = spec
@@ -88,6 +103,7 @@ class FrameSource:
         self.min_pano_width = min_pano_width
         self.stats = SourceStats()
         self._closed = False
+        self._seq = 0                  # frame numbers run on across reopens
 
     def _frames(self) -> Iterator[Frame]:
         raise NotImplementedError
@@ -97,17 +113,31 @@ class FrameSource:
         return None
 
     def frames(self) -> Iterator[Frame]:
-        pacer = None if self.live else Pacer(self.speed)
-        seq = 0
+        """The source's frames; a live source raises CameraLost when it vanishes, ends or stays
+        silent for `silent_s` (then `reopen()` and iterate again)."""
+        pacer = None if self.live else Pacer(self.speed, lambda: self._closed)
+        last = time.monotonic()
         for frame in self._frames():
             if self._closed:
                 return
+            if frame is None:          # a live source polled and got nothing
+                silent = time.monotonic() - last
+                if silent > self.silent_s:
+                    raise CameraLost(f"no frame for {silent:.1f} s")
+                continue
+            last = time.monotonic()
             if pacer is not None:
                 pacer.wait(frame.t_ns)
-            frame.seq = seq
-            seq += 1
+            frame.seq = self._seq
+            self._seq += 1
             self.stats.frames += 1
             yield frame
+        if self.live and not self._closed:
+            raise CameraLost("the camera stream ended")
+
+    def reopen(self) -> None:
+        """Close the device and open it again; raises while it is not back. Live sources only."""
+        raise NotImplementedError(f"{self.name} sources are not reopened")
 
     def __iter__(self) -> Iterator[Frame]:
         return self.frames()
@@ -144,23 +174,30 @@ def parse_speed(text: str | float | None) -> float | None:
 
 class Pacer:
     """Releases recorded frames at their recorded spacing / speed on the monotonic clock.
-    A frame that is already late is released at once (the runtime drops stale frames)."""
+    A frame that is already late is released at once (the runtime drops stale frames). Time
+    going backwards, or jumping ahead more than MAX_PACED_GAP_S, restarts the pacing there
+    (a damaged or far-off timestamp never stalls the replay); `closed()` ends a wait."""
 
-    def __init__(self, speed: float | None):
+    def __init__(self, speed: float | None, closed=lambda: False):
         self.speed = speed
+        self.closed = closed
         self.t0_ns: int | None = None
         self.wall0: float = 0.0
+        self.last_ns: int | None = None
 
     def wait(self, t_ns: int) -> None:
         if self.speed is None:
             return
         now = time.monotonic()
-        if self.t0_ns is None or t_ns < self.t0_ns:      # first frame, or time went backwards
-            self.t0_ns, self.wall0 = t_ns, now
+        if self.t0_ns is None or t_ns < self.t0_ns or \
+                (t_ns - self.last_ns) / 1e9 > MAX_PACED_GAP_S:
+            self.t0_ns, self.wall0, self.last_ns = t_ns, now, t_ns
             return
+        self.last_ns = t_ns
         due = self.wall0 + (t_ns - self.t0_ns) / 1e9 / self.speed
-        if due > now:
-            time.sleep(due - now)
+        while due > now and not self.closed():
+            time.sleep(min(due - now, 0.2))
+            now = time.monotonic()
 
 
 # ------------------------------------------------------------------ panorama decoding
@@ -193,9 +230,13 @@ def reduce_factor(pano_width: int, min_width: int | None) -> int:
     return factor
 
 
-def jpeg_size(data: bytes | memoryview) -> tuple[int, int] | None:
-    """(width, height) from a JPEG's SOF marker without decoding it; None if not found."""
-    buf = bytes(data[:65536]) if len(data) > 65536 else bytes(data)
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def jpeg_size(data: bytes | memoryview | np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's SOF marker without decoding it; None if not found. Walks
+    the segments by their lengths (however long the EXIF before it), up to the scan data."""
+    buf = memoryview(data).cast("B") if not isinstance(data, bytes) else data
     if len(buf) < 4 or buf[0] != 0xFF or buf[1] != 0xD8:
         return None
     i = 2
@@ -210,6 +251,8 @@ def jpeg_size(data: bytes | memoryview) -> tuple[int, int] | None:
         if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
             i += 2
             continue
+        if marker in (0xD9, 0xDA):       # end of image, start of scan: no frame header before
+            return None
         length = int.from_bytes(buf[i + 2:i + 4], "big")
         if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
             height = int.from_bytes(buf[i + 5:i + 7], "big")
@@ -219,18 +262,38 @@ def jpeg_size(data: bytes | memoryview) -> tuple[int, int] | None:
     return None
 
 
+def png_size(data: bytes | memoryview | np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR chunk (which must come first); None if not a PNG."""
+    head = bytes(memoryview(data).cast("B")[:24]) if not isinstance(data, bytes) else data[:24]
+    if len(head) < 24 or head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+class ImageRefused(ValueError):
+    """An image that is not decoded: its header is missing or declares too many pixels."""
+
+
 def decode_image(data: bytes | np.ndarray, min_pano_width: int | None = None,
                  panorama: bool = True) -> tuple[np.ndarray | None, int]:
     """Decode JPEG/PNG bytes to BGR. Panoramas are decoded reduced when `min_pano_width` allows.
-    Returns (image or None, reduction factor)."""
+    Returns (image or None when the decoder fails, reduction factor). The size is read from
+    the header first: an image declaring more than MAX_PIXELS, or whose header cannot be read,
+    raises ImageRefused without being decoded (a 631-byte JPEG may declare 8000x8000)."""
     arr = data if isinstance(data, np.ndarray) else np.frombuffer(data, dtype=np.uint8)
     if arr.size == 0:
-        return None, 1
+        raise ImageRefused("empty image")
+    is_png = arr[:8].tobytes() == PNG_SIGNATURE
+    size = png_size(arr) if is_png else jpeg_size(arr)
+    if size is None:
+        raise ImageRefused("no PNG or JPEG header with the image size")
+    width, height = size
+    if width * height > MAX_PIXELS:
+        raise ImageRefused(f"header declares {width}x{height} pixels, over the "
+                           f"{MAX_PIXELS // 1_000_000} Mpixel limit")
     factor = 1
-    if panorama and min_pano_width:
-        size = jpeg_size(arr[:65536].tobytes())
-        if size is not None:
-            factor = reduce_factor(size[0], min_pano_width)
+    if panorama and min_pano_width and not is_png:
+        factor = reduce_factor(width, min_pano_width)
     try:
         image = cv2.imdecode(arr, _reduced_flags()[factor])
     except cv2.error:

@@ -24,8 +24,9 @@ T0_NS = 1_700_000_000_000_000_000
 
 class PtyReader:
     """The far end of a serial cable: a pseudo-terminal whose tty (`path`) the program under
-    test writes to, while a thread decodes the protocol frames into `received`. Used as a
-    context manager; on a clean exit it waits for the frames still in flight."""
+    test writes to, while a thread decodes the protocol frames into `received` (with the
+    monotonic time each arrived in `stamps`); `send(command)` writes a controller's command.
+    Used as a context manager; on a clean exit it waits for the frames still in flight."""
 
     def __init__(self):
         self._master, self._slave = os.openpty()
@@ -33,7 +34,9 @@ class PtyReader:
         tty.setraw(self._slave)
         self.path = os.ttyname(self._slave)
         self.received: list = []
+        self.stamps: list[float] = []
         self.decoder = protocol.StreamDecoder()
+        self.encoder = protocol.Encoder()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._read, daemon=True)
 
@@ -41,9 +44,32 @@ class PtyReader:
         while not self._stop.is_set():
             if select.select([self._master], [], [], 0.05)[0]:
                 try:
-                    self.received.extend(self.decoder.feed(os.read(self._master, 4096)))
+                    msgs = self.decoder.feed(os.read(self._master, 4096))
                 except OSError:
                     return
+                now = time.monotonic()
+                self.stamps.extend([now] * len(msgs))
+                self.received.extend(msgs)
+
+    def send(self, *commands) -> None:
+        """Write commands as the controller would (all in one write)."""
+        os.write(self._master, b"".join(self.encoder.encode(c) for c in commands))
+
+    def since(self, t: float, kind=None) -> list:
+        """What arrived at or after monotonic time `t` (of one message class)."""
+        return [m for m, s in zip(list(self.received), list(self.stamps))
+                if s >= t and (kind is None or isinstance(m, kind))]
+
+    def wait_for(self, cond, seconds: float):
+        """The first message arrived so far that satisfies `cond`, waiting up to `seconds`."""
+        end = time.monotonic() + seconds
+        while True:
+            for m in list(self.received):
+                if cond(m):
+                    return m
+            if time.monotonic() > end:
+                return None
+            time.sleep(0.02)
 
     def __enter__(self) -> "PtyReader":
         self._thread.start()
@@ -82,8 +108,10 @@ def write_recording(path: Path, n: int = 6, width: int = 512, height: int = 256,
                     period_ns: int = 100_000_000, corrupt: set[int] = frozenset(),
                     topic: str = "/camera/pano", chunk_size: int = 64 * 1024,
                     finish: bool = True, with_truth: bool = True,
-                    times_ns: list[int] | None = None) -> list[bytes]:
-    """Write an MCAP recording of `n` frames; frames in `corrupt` carry garbage instead of a JPEG.
+                    times_ns: list[int] | None = None, images: dict[int, bytes] | None = None,
+                    infos: dict[int, bytes] | None = None) -> list[bytes]:
+    """Write an MCAP recording of `n` frames; frames in `corrupt` carry garbage instead of a JPEG,
+    frames in `images` those bytes, and `infos` replaces frames' /ground_truth/info bytes.
     Returns the image payloads in order. `finish=False` leaves it without summary/footer."""
     payloads = []
     fh = open(path, "wb")
@@ -101,7 +129,7 @@ def write_recording(path: Path, n: int = 6, width: int = 512, height: int = 256,
     for i in range(n):
         t = T0_NS + (times_ns[i] if times_ns is not None else i * period_ns)
         data = b"\xff\xd8\xff\xe0 not really a jpeg" + bytes(range(50)) if i in corrupt \
-            else jpeg(pano_image(i, width, height))
+            else (images or {}).get(i) or jpeg(pano_image(i, width, height))
         payloads.append(data)
         msg = CompressedImage(frame_id="camera", format="jpeg", data=data)
         msg.timestamp.FromNanoseconds(t)
@@ -114,7 +142,8 @@ def write_recording(path: Path, n: int = 6, width: int = 512, height: int = 256,
             pose.pose.orientation.w = 1.0
             writer.add_message(pose_ch, t, pose.SerializeToString(), t, sequence=i)
             info = {"deck": "L2", "scene": "008", "frame": i, "heading_deg": 10.0 * i}
-            writer.add_message(info_ch, t, json.dumps(info).encode(), t, sequence=i)
+            writer.add_message(info_ch, t, (infos or {}).get(i) or json.dumps(info).encode(), t,
+                               sequence=i)
     if finish:
         writer.finish()
     else:
@@ -128,9 +157,11 @@ CROP = {"hfov_deg": 120.0, "width": 64, "height": 64}
 DESC_DIM, FEAT_DIM = 32, 16
 
 
-def _stage1_model(path: Path, seed: int = 0) -> None:
+def _stage1_model(path: Path, seed: int = 0, nan_on_black: bool = False) -> None:
     """A small stage-1 graph honouring the contract: image [N,3,64,64] -> 8x8 average pool ->
-    descriptor = L2norm(flat @ W1) [N,32], feature = flat @ W2 [N,16]."""
+    descriptor = L2norm(flat @ W1) [N,32], feature = flat @ W2 [N,16]. `nan_on_black` divides
+    the raw descriptor by the image's maximum first: the same descriptor for any image but an
+    all-black one, whose descriptor is then NaN (as a broken model's output may be)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -144,7 +175,10 @@ def _stage1_model(path: Path, seed: int = 0) -> None:
         helper.make_node("AveragePool", ["centred"], ["pooled"], kernel_shape=[8, 8],
                          strides=[8, 8]),
         helper.make_node("Flatten", ["pooled"], ["flat"], axis=1),
-        helper.make_node("MatMul", ["flat", "w1"], ["raw"]),
+        helper.make_node("MatMul", ["flat", "w1"], ["raw0"]),
+        *([helper.make_node("ReduceMax", ["image"], ["peak"], keepdims=0),
+           helper.make_node("Div", ["raw0", "peak"], ["raw"])] if nan_on_black else
+          [helper.make_node("Identity", ["raw0"], ["raw"])]),
         helper.make_node("LpNormalization", ["raw"], ["descriptor"], axis=1, p=2),
         helper.make_node("MatMul", ["flat", "w2"], ["feature"]),
     ]
@@ -218,7 +252,8 @@ def crop_for_map(pano: np.ndarray, yaw: float) -> np.ndarray:
 
 
 def build_bundle(out: Path, panos: list[np.ndarray], positions: list[tuple[float, float]],
-                 decks: list[str], yaws=(0, 60, 120, 180, 240, 300), view_offsets=None) -> Path:
+                 decks: list[str], yaws=(0, 60, 120, 180, 240, 300), view_offsets=None,
+                 nan_on_black: bool = False) -> Path:
     """A complete bundle: the two tiny graphs, a map of every pano's six crops computed with the
     bundle's own stage 1 (as export does), calib.yaml, and a manifest with sha256s. With
     `view_offsets` (e.g. (0, 180)) the map carries view_partners and the manifest the retrieval
@@ -230,7 +265,7 @@ def build_bundle(out: Path, panos: list[np.ndarray], positions: list[tuple[float
     from proteus_edge.core.ship import XHZ_DECKS, CoordNorm
 
     out.mkdir(parents=True, exist_ok=True)
-    _stage1_model(out / "stage1.onnx")
+    _stage1_model(out / "stage1.onnx", nan_on_black=nan_on_black)
     _stage2_model(out / "stage2.onnx")
     sess = ort.InferenceSession(str(out / "stage1.onnx"), providers=["CPUExecutionProvider"])
     descs, feats, pos, yaw_out, deck_out, ids = [], [], [], [], [], []

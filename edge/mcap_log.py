@@ -32,12 +32,13 @@ from pathlib import Path
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from mcap.records import Channel, Chunk, Message, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from proteus_edge.core import topics
 from proteus_edge.core.errors import UserError
+from proteus_edge.edge.source_mcap import CHUNK_LIMIT, inflate_chunk
 
 log = logging.getLogger("proteus_edge.edge.mcap_log")
 
@@ -240,7 +241,7 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
         writer = Writer(fout, compression=CompressionType.ZSTD)
         writer.start(profile=PROFILE, library=f"{LIBRARY} log recover")
         records = StreamReader(fin, validate_crcs=True, emit_chunks=True,
-                               record_size_limit=1 << 30).records
+                               record_size_limit=CHUNK_LIMIT).records
 
         def handle(record) -> None:
             if isinstance(record, Schema):
@@ -266,8 +267,9 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
             try:
                 record = next(records)
                 if isinstance(record, Chunk):
-                    # Decompress and CRC-check the whole chunk before taking any of it.
-                    inner = breakup_chunk(record, validate_crc=True)
+                    # Decompress (within its declared size, capped) and CRC-check the whole
+                    # chunk before taking any of it; an oversized one ends the salvage there.
+                    inner = inflate_chunk(record, f"{src} at offset {fin.tell()}")
                     for r in inner:
                         handle(r)
                 else:

@@ -27,6 +27,8 @@ from proteus_edge.firmware_bridge.link import parse_serial_url
 
 log = logging.getLogger("proteus_edge.edge.serial_out")
 
+LINE_SHARE = 0.75      # of the line's bytes, what poses and heartbeats may take
+
 
 class SerialFeed:
     def __init__(self, url: str, queue_frames: int = 32, heartbeat_s: float = 1.0,
@@ -93,11 +95,13 @@ class SerialFeed:
         self.send(pose)
 
     def max_pose_rate_hz(self) -> float:
-        """The highest POSE rate the line carries beside the heartbeat (8N1: 10 bits a byte)."""
+        """The highest POSE rate the line carries beside the heartbeat, with a quarter of it
+        kept for ACKs and noise (8N1: 10 bits a byte): 20.4 Hz at 9600 baud, as PROTOCOL.md
+        advises."""
         p = self.protocol
         pose = len(p.encode(p.Pose(t_us=0, x=0.0, y=0.0, deck=0), 0))
         heartbeat = len(p.encode(p.Heartbeat(0, p.State.TRACKING, "", ""), 0))
-        return max(0.0, self.baud / 10.0 - heartbeat / self.heartbeat_s) / pose
+        return max(0.0, LINE_SHARE * self.baud / 10.0 - heartbeat / self.heartbeat_s) / pose
 
     def poll_commands(self) -> list:
         out = []

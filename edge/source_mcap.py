@@ -39,9 +39,11 @@ MAX_JSON_BYTES = 64 << 10      # a ground-truth info message is a few dozen byte
 MAX_NAME_CHARS = 64            # deck and scene names
 
 
-def _inflate(chunk: Chunk, where: str, limit: int) -> bytes:
+def inflate_chunk(chunk: Chunk, where: str, limit: int = CHUNK_LIMIT,
+                  validate_crc: bool = True) -> list:
     """The chunk's records, decompressed to at most its declared size (itself at most
-    `limit`); a chunk that declares more, or holds more than it declares, is refused."""
+    `limit`) and CRC-checked; a chunk that declares more, or holds more than it declares, is
+    refused (UserError naming `where`); a damaged one raises ValueError."""
     size = chunk.uncompressed_size
     if size > limit:
         raise UserError(f"{where}: chunk declares {size} bytes uncompressed, over the "
@@ -69,7 +71,8 @@ def _inflate(chunk: Chunk, where: str, limit: int) -> bytes:
                         "declares (damaged, or not a recording)")
     if len(data) < size:
         raise ValueError(f"chunk holds {len(data)} of the {size} bytes it declares")
-    return data
+    return breakup_chunk(dataclasses.replace(chunk, compression="", data=data),
+                         validate_crc=validate_crc)
 
 
 def iter_messages(path, validate_crcs: bool = True, on_truncation=None,
@@ -93,16 +96,13 @@ def iter_messages(path, validate_crcs: bool = True, on_truncation=None,
                 else:
                     record = next(records)
                     if isinstance(record, Chunk):
-                        data = _inflate(record, f"{path} at offset {offset}", chunk_limit)
-                        pending = breakup_chunk(dataclasses.replace(record, compression="",
-                                                                    data=data),
-                                                validate_crc=validate_crcs)[::-1]
+                        pending = inflate_chunk(record, f"{path} at offset {offset}",
+                                                chunk_limit, validate_crcs)[::-1]
                         continue
             except StopIteration:
                 return
             except RecordLengthLimitExceeded as exc:
-                raise UserError(f"{path} at offset {offset}: a record of {exc.length} bytes, "
-                                f"over the {chunk_limit >> 20} MB limit (damaged, or not a "
+                raise UserError(f"{path} at offset {offset}: {exc} (damaged, or not a "
                                 "recording)") from None
             except UserError:
                 raise

@@ -113,13 +113,15 @@ def test_an_image_declaring_too_much_is_refused_before_decoding(data, reason):
 
 
 def test_the_631_byte_bomb_costs_no_big_allocation():
-    """In a fresh process (its peak RSS is its own): refusing the bomb leaves the peak where it
-    was; decoding it unguarded (the control) raises it by the 190 MB of an 8000x8000 image."""
+    """In a fresh process, its peak RSS (VmHWM: the process's own, where getrusage's would
+    start at the parent's): refusing the bomb leaves the peak where it was; decoding it
+    unguarded (the control) raises it by the 190 MB of an 8000x8000 image."""
     code = (
-        "import resource, sys, cv2, numpy as np\n"
+        "import re, sys, cv2, numpy as np\n"
         "from proteus_edge.edge.sources import ImageRefused, decode_image\n"
         "data = bytes.fromhex(sys.argv[1])\n"
-        "peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024\n"
+        "peak = lambda: int(re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read())"
+        ".group(1)) / 1024\n"
         "before = peak()\n"
         "try:\n"
         "    decode_image(data)\n"
@@ -144,13 +146,16 @@ def test_a_bomb_in_a_recording_is_a_counted_decode_failure(tmp_path):
 
 
 # ---------------------------------------------------------------------------- MCAP records
-def _first_chunk_offset(path) -> int:
+def _first_chunk_offset(path, skip: int = 0) -> int:
+    """Where the first chunk record (after `skip` others) starts."""
     data = path.read_bytes()
     i = 8
     while True:
         opcode, length = data[i], struct.unpack_from("<Q", data, i + 1)[0]
         if opcode == 0x06:
-            return i
+            if skip == 0:
+                return i
+            skip -= 1
         i += 9 + length
 
 
@@ -170,6 +175,56 @@ def test_a_chunk_declaring_too_much_is_refused_with_file_and_offset(tmp_path, de
     with pytest.raises(UserError) as info:
         list(source)
     assert str(info.value) == f"{rec} at offset {offset}: {message} (damaged, or not a recording)"
+
+
+def test_log_recover_stops_at_a_chunk_declaring_too_much(tmp_path):
+    from proteus_edge.edge.mcap_log import recover
+
+    src = tmp_path / "log.mcap"
+    write_recording(src, n=40, chunk_size=16 * 1024)       # several chunks
+    second = _first_chunk_offset(src, skip=1)
+    data = bytearray(src.read_bytes())
+    data[second + 9 + 16:second + 9 + 24] = struct.pack("<Q", 1 << 40)
+    src.write_bytes(bytes(data))
+    result = recover(src, tmp_path / "out.mcap")
+    assert result["truncated"] and "over the 256 MB limit" in result["reason"]
+    assert 0 < result["topics"]["/camera/pano"] < 40       # the chunks before it are kept
+
+
+def test_a_record_longer_than_the_limit_is_refused_before_it_is_read(tmp_path):
+    rec = tmp_path / "long.mcap"
+    write_recording(rec, n=4)
+    offset = _first_chunk_offset(rec)
+    data = bytearray(rec.read_bytes())
+    data[offset + 1:offset + 9] = struct.pack("<Q", 1 << 40)          # the record's length
+    rec.write_bytes(bytes(data))
+    with pytest.raises(UserError) as info:
+        list(open_source(str(rec), speed=None))
+    assert str(info.value) == (f"{rec} at offset {offset}: CHUNK record has length "
+                               f"{1 << 40} that exceeds limit {256 << 20} (damaged, or not a "
+                               "recording)")
+
+
+def test_lz4_chunks_replay_within_their_declared_size(tmp_path):
+    from mcap.writer import CompressionType
+
+    rec = tmp_path / "lz4.mcap"
+    with open(rec, "wb") as fh:
+        writer = Writer(fh, compression=CompressionType.LZ4)
+        writer.start(profile="", library="edge-tests")
+        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+        from mcap_protobuf.schema import build_file_descriptor_set
+
+        sid = writer.register_schema("foxglove.CompressedImage", "protobuf",
+                                     build_file_descriptor_set(CompressedImage)
+                                     .SerializeToString())
+        ch = writer.register_channel(topics.CAMERA_PANO, "protobuf", sid)
+        for i in range(3):
+            msg = CompressedImage(format="jpeg", data=jpeg(pano_image(i)))
+            writer.add_message(ch, T0_NS + i, msg.SerializeToString(), T0_NS + i)
+        writer.finish()
+    frames = list(open_source(str(rec), speed=None))
+    assert len(frames) == 3 and frames[0].image.shape == (256, 512, 3)
 
 
 def test_a_bomb_chunk_ends_the_run_with_one_line_and_a_report(tmp_path):

@@ -179,11 +179,11 @@ def test_inbound_commands_are_rate_limited_and_queue_drops_counted(rate, sent, t
 
 @pytest.mark.parametrize("baud", [9600, 115200])
 def test_the_pose_rate_a_line_carries(baud):
-    """(baud / 10 bits - a 47-byte heartbeat a second) / 33-byte POSE frames (PROTOCOL.md's
-    sizes): 27.7 Hz at 9600 baud."""
+    """(3/4 of baud / 10 bits - a 47-byte heartbeat a second) / 33-byte POSE frames
+    (PROTOCOL.md's sizes): 20.4 Hz at 9600 baud, the "about 20 Hz" PROTOCOL.md advises."""
     feed = SerialFeed(f"loop://@{baud}")
     try:
-        assert feed.max_pose_rate_hz() == pytest.approx((baud / 10 - 47) / 33)
+        assert feed.max_pose_rate_hz() == pytest.approx((0.75 * baud / 10 - 47) / 33)
     finally:
         feed.close(flush_s=0.0)
 

@@ -332,8 +332,8 @@ def test_the_rotating_log_directory_removed_mid_run(scene, localizer, tmp_path):
 
 # ---------------------------------------------------------------------------- commands
 def test_a_rate_the_line_cannot_carry_is_rejected_and_a_storm_is_cut(scene, localizer):
-    """At 9600 baud the line carries 27.7 POSE frames a second beside the heartbeat: SET_RATE
-    29 is refused, 20 taken. A storm of 100 commands in one burst: 20 are taken and answered,
+    """At 9600 baud the line carries 20.4 POSE frames a second beside the heartbeat (with a
+    quarter of it kept for ACKs and noise): SET_RATE 21 is refused, 20 taken. A storm of 100 commands in one burst: 20 are taken and answered,
     the rest dropped unanswered and counted."""
     root, _ = scene
     rec = root / "commands.mcap"
@@ -345,7 +345,7 @@ def test_a_rate_the_line_cannot_carry_is_rejected_and_a_storm_is_cut(scene, loca
         thread.start()
         try:
             assert far_end.wait_for(lambda m: isinstance(m, protocol.Pose), 10)
-            far_end.send(protocol.SetRate(29))
+            far_end.send(protocol.SetRate(21))
             assert far_end.wait_for(lambda m: isinstance(m, protocol.Ack), 3)
             far_end.send(protocol.SetRate(20))
             assert far_end.wait_for(lambda m: isinstance(m, protocol.Ack) and

@@ -16,7 +16,8 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q $(PIP_FLAGS) --upgrade pip
-	$(BIN)/python -m pip install -q $(PIP_FLAGS) -e '.[$(EXTRAS)]'
+	@# setuptools notes every editable install of a package-dir layout; nothing to act on here
+	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install -q $(PIP_FLAGS) -e '.[$(EXTRAS)]'
 	@touch $@
 
 # Debian packages the tests use for real: sshd + rsync (flashing over SSH), cmake + ninja (C),

@@ -238,7 +238,7 @@ def test_a_bomb_chunk_ends_the_run_with_one_line_and_a_report(tmp_path):
     rec.write_bytes(bytes(data))
     report = tmp_path / "r.json"
     with pytest.raises(UserError, match=f"at offset {offset}: chunk declares") as info:
-        run(RunConfig(bundle=bundle, source=str(rec), speed="max", json=report))
+        run(RunConfig(bundle=bundle, source=str(rec), speed="max", json=report, allow_unsigned=True))
     assert "\n" not in str(info.value)
     assert json.loads(report.read_text())["error"] == str(info.value)
 
@@ -251,7 +251,8 @@ def test_a_recording_without_camera_messages_is_an_error(tmp_path):
         writer.finish()
     bundle = build_bundle(tmp_path / "bundle", [pano_image(i) for i in range(N)],
                           [truth_xy(i) for i in range(N)], ["L2"] * N)
-    r = _run_cli("run", "--bundle", str(bundle), "--source", str(empty), "--speed", "max")
+    r = _run_cli("run", "--bundle", str(bundle), "--source", str(empty), "--speed", "max",
+                 "--allow-unsigned")
     assert r.returncode == 2
     assert r.stderr.strip() == (f"proteus-edge run: error: --source {empty}: no /camera/pano "
                                 "or /camera/image messages (foxglove.CompressedImage)")

@@ -253,7 +253,8 @@ def test_frames_refused_in_a_row_exit_non_zero_with_one_line(scene):
     write_recording(rec, n=n, topic="/camera/image", images={i: wrong for i in range(n)})
     report = root / "wrong-size.json"
     r = subprocess.run([sys.executable, "-m", "proteus_edge", "run", "--bundle", str(bundle),
-                        "--source", str(rec), "--speed", "max", "--json", str(report)],
+                        "--source", str(rec), "--speed", "max", "--json", str(report),
+                        "--allow-unsigned"],
                        capture_output=True, text=True, timeout=120,
                        env=dict(os.environ, PROTEUS_NO_PROGRESS="1"))
     assert r.returncode == 2
@@ -283,7 +284,7 @@ def test_a_log_over_the_file_size_limit_turns_off_and_the_run_goes_on(scene, tmp
         r = subprocess.run([sys.executable, "-m", "proteus_edge", "run", "--bundle",
                             str(bundle), "--source", str(rec), "--log", str(log),
                             "--thumbnails", "50", "--serial", far_end.path,
-                            "--json", str(report)],
+                            "--json", str(report), "--allow-unsigned"],
                            capture_output=True, text=True, timeout=120,
                            preexec_fn=limit_files, env=dict(os.environ, PROTEUS_NO_PROGRESS="1"))
     assert r.returncode == 0, r.stderr

@@ -103,7 +103,7 @@ def test_commands_cannot_stall_the_loop_or_take_it_out_of_range(tmp_path):
     with PtyReader() as far_end:
         proc = subprocess.Popen([sys.executable, "-m", "proteus_edge", "run", "--bundle",
                                  str(bundle), "--source", str(rec), "--serial", far_end.path,
-                                 "--json", str(report)],
+                                 "--json", str(report), "--allow-unsigned"],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             assert far_end.wait_for(lambda m: isinstance(m, protocol.Pose), 60), "no pose"

@@ -27,7 +27,7 @@ def register(sub) -> None:
                                    "verify it, switch `current` atomically, run the health "
                                    "check and roll back by itself when it fails.")
     p.add_argument("bundle", nargs="?", type=Path, help="bundle directory or .tar")
-    p.add_argument("--host", help="user@robot[:port]: flash over SSH")
+    p.add_argument("--host", help="[user@]robot[:port] or [user@][ipv6]:port: flash over SSH")
     p.add_argument("--root", default=None,
                    help="install root (default /; with --host, the root on the robot)")
     p.add_argument("--key", type=Path, metavar="PUB",
@@ -68,7 +68,7 @@ def register(sub) -> None:
     for action, func in ((add, run_trust_add), (lst, run_trust_list), (rm, run_trust_remove)):
         action.add_argument("--root", default=None,
                             help="the robot's root (default /; with --host, the root on the robot)")
-        action.add_argument("--host", help="user@robot[:port]: over SSH")
+        action.add_argument("--host", help="[user@]robot[:port] or [user@][ipv6]:port: over SSH")
         action.add_argument("--remote-cmd", default="proteus-edge",
                             help="proteus-edge command on the robot (with --host)")
         action.add_argument("--ssh-option", action="append", default=[], metavar="OPT",

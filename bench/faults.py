@@ -522,15 +522,16 @@ def _cell(v) -> str:
 
 
 def table_markdown(rows: list[dict]) -> str:
-    head = ["fault", "survived", "frames_lost", "log_seconds_lost", "refused_with", "ok"]
+    head = ["fault", "survived", "frames_lost", "log_seconds_lost", "refused_with", "ok",
+            "detail"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         refused = r["refused_with"]
-        if refused and len(refused) > 120:
-            refused = refused[:117] + "..."
+        if refused and len(refused) > 100:
+            refused = refused[:97] + "..."
         lines.append("| " + " | ".join(_cell(v) for v in (
             r["fault"], r["survived"], r["frames_lost"], r["log_seconds_lost"], refused,
-            r["ok"])) + " |")
+            r["ok"], r["detail"])) + " |")
     return "\n".join(lines)
 
 

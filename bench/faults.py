@@ -393,7 +393,8 @@ def fault_command_storm(work: Path, opts) -> dict:
     return row("command_storm", survived=done,
                ok=done and steady and r["commands_rejected"] == 3 and limited >= 80,
                frames_lost=r["dropped_stale"],
-               detail=f"{len(after)} poses in the 2.5 s after (longest gap {_max_gap(after):.2f} s), "
+               detail=f"{len(after)} poses in the 2.5 s after (longest gap "
+                      f"{_max_gap(after):.2f} s), "
                       f"{r['commands_rejected']} "
                       f"rejected, {limited} rate-limited/dropped, rate {r['rate_hz']:g} Hz")
 

@@ -37,7 +37,7 @@ from edge_testkit import (PtyReader, build_bundle, jpeg, pano_image, truth_xy,  
 from proteus_edge.core.bundle import (TrustStore, generate_keypair, load_bundle,  # noqa: E402
                                       pack_bundle, sign_bundle)
 from proteus_edge.core.errors import UserError  # noqa: E402
-from proteus_edge.deploy.flash import PAUSE_ENV, PHASES, Layout, boot_check, flash  # noqa: E402
+from proteus_edge.deploy.flash import PHASES, Layout, boot_check, flash  # noqa: E402
 from proteus_edge.deploy.trust import add_key  # noqa: E402
 from proteus_edge.firmware_bridge import protocol  # noqa: E402
 
@@ -153,22 +153,9 @@ def fault_nested_manifest(work: Path, opts) -> dict:
 
 # ------------------------------------------------------------------ flash killed / signalled
 def _paused_flash(bundle: Path, root: Path, phase: str, *extra) -> subprocess.Popen:
-    """`proteus-edge flash` in a subprocess, stopped at `phase` (PROTEUS_FLASH_PAUSE_AT)."""
-    proc = subprocess.Popen([sys.executable, "-m", "proteus_edge", "flash", str(bundle),
-                             "--root", str(root), *extra], stderr=subprocess.PIPE,
-                            env=dict(ENV, **{PAUSE_ENV: phase}))
-    fd, seen, deadline = proc.stderr.fileno(), b"", time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if select.select([fd], [], [], 0.5)[0]:
-            chunk = os.read(fd, 4096)
-            seen += chunk
-            if f"flash paused at {phase}\n".encode() in seen:
-                return proc
-            if not chunk:
-                break
-    proc.kill()
-    proc.wait()
-    raise RuntimeError(f"flash never paused at {phase}: {seen.decode(errors='replace')[-300:]}")
+    """`proteus-edge flash` stopped at `phase`: tests/deploy/conftest.py start_paused_flash."""
+    conftest = _load("deploy_conftest", REPO / "tests" / "deploy" / "conftest.py")
+    return conftest.start_paused_flash(bundle, root, phase, *extra, env=ENV, timeout_s=120)
 
 
 def fault_kill_flash(work: Path, opts, phase: str) -> dict:

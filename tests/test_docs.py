@@ -20,7 +20,7 @@ DOCS = ["README.md", "CHANGELOG.md", "model/README.md", "edge/README.md",
 # References to rounds of work, issue trackers and CI logs: the project describes itself.
 HISTORY = [re.compile(p, re.I) for p in (
     r"\bsession [0-9]+", r"\bsessions? (1[0-9]|[2-9])\b", r"\bthe (models|edge|export|deploy) issue",
-    r"#[0-9]+ asks", r"#[0-9]+'s\b", r"clean-clone CI row", r"\bissue #?[0-9]+")]
+    r"#[0-9]+ asks", r"#[0-9]+'s\b", r"clean-clone CI[ ]row", r"\bissue #?[0-9]+")]
 
 
 def tracked_text_files() -> list[Path]:
@@ -134,8 +134,10 @@ def test_tracked_files_speak_of_the_project_itself():
 
 def test_history_patterns_catch_what_they_are_for(tmp_path):
     probe = tmp_path / "probe.md"
-    probe.write_text("as measured in session 16\nthe models issue\n#3 asks for it\n"
-                     "#3's target\nsee issue #12\nthe clean-clone CI row\nsessions 9 and 10\n"
+    # assembled here so this file does not hold the phrases it forbids
+    sess, asks, row = "sess" + "ion", "#3 " + "asks", "clean-clone CI " + "row"
+    probe.write_text(f"as measured in {sess} 16\nthe models {'issue'}\n{asks} for it\n"
+                     f"#3's target\nsee issue #12\nthe {row}\n{sess}s 9 and 10\n"
                      "ONNX Runtime sessions; a pytest session; 1.25x target\n")
     found = []
     for n, line in enumerate(probe.read_text().splitlines(), 1):

@@ -74,12 +74,14 @@ def release_tag():
     return _release_tag
 
 
-def _paused_flash(bundle, root, phase, *extra) -> subprocess.Popen:
+def start_paused_flash(bundle, root, phase, *extra, env=None, timeout_s=60.0) -> subprocess.Popen:
+    """`proteus-edge flash` in a subprocess, stopped at `phase` (PROTEUS_FLASH_PAUSE_AT); the
+    tests and bench/faults.py kill or signal it there."""
     proc = subprocess.Popen([sys.executable, "-m", "proteus_edge", "flash", str(bundle),
                              "--root", str(root), *extra], stderr=subprocess.PIPE,
-                            env=dict(os.environ, **{PAUSE_ENV: phase}))
+                            env=dict(env or os.environ, **{PAUSE_ENV: phase}))
     # unbuffered reads: a buffered reader may hold the line select() no longer reports
-    fd, seen, deadline = proc.stderr.fileno(), b"", time.monotonic() + 60
+    fd, seen, deadline = proc.stderr.fileno(), b"", time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if select.select([fd], [], [], 0.5)[0]:
             chunk = os.read(fd, 4096)
@@ -89,11 +91,12 @@ def _paused_flash(bundle, root, phase, *extra) -> subprocess.Popen:
             if not chunk:
                 break
     proc.kill()
-    pytest.fail(f"flash never paused at {phase}: {seen.decode(errors='replace')}")
+    proc.wait()
+    raise RuntimeError(f"flash never paused at {phase}: {seen.decode(errors='replace')[-300:]}")
 
 
 @pytest.fixture
 def paused_flash():
     """paused_flash(bundle, root, phase, *flash options): `proteus-edge flash` in a subprocess,
     stopped at `phase` (PROTEUS_FLASH_PAUSE_AT), for the test to kill or signal."""
-    return _paused_flash
+    return start_paused_flash

@@ -42,3 +42,9 @@ SERIAL_LINK = "/serial/link"               # JSON serial link state changes
 LOG_GROUND_TRUTH_POSE = GROUND_TRUTH_POSE  # carried through from a replay
 LOG_GROUND_TRUTH_INFO = GROUND_TRUTH_INFO
 THUMBNAIL = "/camera/thumbnail"            # foxglove.CompressedImage, low rate, optional
+
+# The scene (core/scene.py), in the run log and in the simulator's recordings.
+MAP_SCENE = "/map/scene"                   # foxglove.SceneUpdate: decks' plans, references, exits
+MAP_FRAMES = "/tf"                         # foxglove.FrameTransforms: ship -> deck_<name>
+EST_MARKER = "/localization/marker"        # foxglove.SceneUpdate: entity "estimate", status colour
+GROUND_TRUTH_MARKER = "/ground_truth/marker"   # foxglove.SceneUpdate: entity "ground_truth"

@@ -50,12 +50,15 @@ class RotatingLog:
         self.removed: list[Path] = []
         self.messages_before = 0
         self._error: str | None = None
+        self._scene = None           # every file carries the map scene
         self._open()
 
     def _open(self) -> None:
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S")
         path = self.directory / f"proteus-{stamp}-{len(self.files):04d}.mcap"
         self.current = McapLog(path, thumbnails=self.thumbnails)
+        if self._scene is not None:
+            self.current.set_scene(*self._scene)
         self.opened = time.monotonic()
         self.files.append(path)
         self.removed += enforce(self.directory, self.policy, active=path)
@@ -99,7 +102,13 @@ class RotatingLog:
                     return getattr(self.current, name)(*args, **kwargs)
         return call
 
+    def set_scene(self, decks, plans) -> None:
+        with self._lock:
+            self._scene = (decks, plans)
+            self.current.set_scene(decks, plans)
+
     pose = _forward("pose")
+    estimate_marker = _forward("estimate_marker")
     json = _forward("json")
     ground_truth = _forward("ground_truth")
     thumbnail = _forward("thumbnail")

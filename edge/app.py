@@ -78,6 +78,7 @@ def run(config: RunConfig, log_writer=None) -> dict:
         if log_writer is None and config.log:
             log_writer = McapLog(config.log, thumbnails=config.thumbnails > 0)
         if log_writer is not None:    # the log says which release ran and how it was trusted
+            log_writer.set_scene(bundle.decks, localizer.scene_plans())
             log_writer.json(topics.DIAGNOSTICS, time.time_ns(),
                             {"bundle_id": bundle.id, "trust": bundle.trust})
         runtime = Runtime(localizer, source, log_writer, rate=config.rate, speed=speed,

@@ -41,6 +41,7 @@ from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_OUTPU
 from proteus_edge.core.policy import (OK_CONFIDENCE, confidence_model, cues, predict, sent_as_ok,
                                       stated_confidence)
 from proteus_edge.core.retrieval import top_k
+from proteus_edge.core import scene
 from proteus_edge.core.tracker import Tracker, TrackerConfig
 from proteus_edge.core.errors import UserError
 from proteus_edge.core.ort_session import session_options
@@ -272,6 +273,12 @@ class Localizer:
         except (KeyError, ValueError, TypeError, AttributeError) as exc:
             raise UserError(f"bundle {self.bundle.path}: manifest deck_exits is unusable "
                             f"({exc}); re-export the bundle") from None
+
+    def scene_plans(self) -> list:
+        """The decks as the log's map scene draws them (core.scene): the map knows reference
+        positions and deck exits, no walls, so each plan is the outline of the surveyed area."""
+        return scene.plans_from_map(self.decks, self.positions, self.deck_index,
+                                    self.bundle.manifest.get("deck_exits"))
 
     def _best_on_deck(self, deck: int) -> tuple:
         rows = self._deck_rows.get(int(deck))

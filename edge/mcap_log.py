@@ -9,6 +9,13 @@ Channels (names in `topics.py`):
     /ground_truth/pose     foxglove.PoseInFrame, carried through from a replay
     /ground_truth/info     JSON {deck, scene, frame, heading_deg}
     /camera/thumbnail      foxglove.CompressedImage, low rate, optional
+    /map/scene             foxglove.SceneUpdate: the decks' plans, references, exits (core/scene.py)
+    /tf                    foxglove.FrameTransforms: ship -> deck_<name>
+    /localization/marker   foxglove.SceneUpdate: entity "estimate", coloured by status
+    /ground_truth/marker   foxglove.SceneUpdate: entity "ground_truth", with its heading
+
+The map scene and the frames are written once, just before the first message of the first
+frame (at its time, so a player that seeks shows them from the start); Foxglove keeps them.
 
 Crash safety: messages go into chunks (zstd, CRC-32 of each chunk) that are closed and flushed
 to the file when they reach `chunk_bytes` OR when `chunk_seconds` have passed since the chunk's
@@ -30,13 +37,15 @@ import time
 from pathlib import Path
 
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from proteus_edge.core import topics
+from proteus_edge.core import scene, topics
 from proteus_edge.core.errors import UserError
 from proteus_edge.edge.source_mcap import CHUNK_LIMIT, inflate_chunk
 
@@ -59,6 +68,9 @@ JSON_SCHEMAS = {
         "state": {"type": "string"}, "port": {"type": "string"}, "reason": {"type": "string"}}}),
     topics.LOG_GROUND_TRUTH_INFO: ("proteus.GroundTruthInfo", {"type": "object"}),
 }
+# The topics of a frame: the map scene goes out before the first of these, at its time.
+FRAME_TOPICS = frozenset({topics.EST_POSE, topics.EST_DECK, topics.EST_STATUS, topics.EST_MARKER,
+                          topics.LOG_GROUND_TRUTH_POSE, topics.THUMBNAIL})
 
 
 def _schema_bytes(cls) -> bytes:
@@ -114,6 +126,14 @@ class McapLog:
             topics.EST_POSE, "protobuf", pose_schema)
         self._ch[topics.LOG_GROUND_TRUTH_POSE] = self._writer.register_channel(
             topics.LOG_GROUND_TRUTH_POSE, "protobuf", pose_schema)
+        for name, cls, chans in (("foxglove.SceneUpdate", SceneUpdate,
+                                  (topics.MAP_SCENE, topics.EST_MARKER, topics.GROUND_TRUTH_MARKER)),
+                                 ("foxglove.FrameTransforms", FrameTransforms, (topics.MAP_FRAMES,))):
+            sid = self._writer.register_schema(name, "protobuf", _schema_bytes(cls))
+            for topic in chans:
+                self._ch[topic] = self._writer.register_channel(topic, "protobuf", sid)
+        self._scene = None             # (decks, plans) until written
+        self._last_xy: tuple[float, float] | None = None
         for topic, (name, schema) in JSON_SCHEMAS.items():
             sid = self._writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
             self._ch[topic] = self._writer.register_channel(topic, "json", sid)
@@ -139,23 +159,40 @@ class McapLog:
                     self.path, self.error)
 
     # ---------------------------------------------------------------- writing
+    def set_scene(self, decks, plans: list) -> None:
+        """The map scene (core.scene.DeckPlan per deck) to write before the first frame."""
+        with self._lock:
+            self._scene = (decks, plans)
+
     def _add(self, topic: str, t_ns: int, data: bytes) -> None:
         with self._lock:
             if self.closed:
                 return
-            ch = self._ch[topic]
-            seq = self._seq.get(ch, 0)
-            self._seq[ch] = seq + 1
-            try:
-                self._writer.add_message(ch, int(t_ns), data, int(t_ns), sequence=seq)
-                self.messages += 1
-                now = time.monotonic()
-                if self._chunk_started is None:
-                    self._chunk_started = now
-                elif now - self._chunk_started >= self.chunk_seconds:
-                    self._flush_locked()
-            except (OSError, ValueError) as exc:
-                self._fail(exc)
+            if self._scene is not None and topic in FRAME_TOPICS:
+                decks, plans = self._scene
+                self._scene = None
+                self._add_locked(topics.MAP_FRAMES, t_ns,
+                                 scene.frame_transforms(decks, t_ns).SerializeToString())
+                self._add_locked(topics.MAP_SCENE, t_ns,
+                                 scene.map_scene(plans, t_ns).SerializeToString())
+            self._add_locked(topic, t_ns, data)
+
+    def _add_locked(self, topic: str, t_ns: int, data: bytes) -> None:
+        if self.closed:        # a failed write just now turned the log off
+            return
+        ch = self._ch[topic]
+        seq = self._seq.get(ch, 0)
+        self._seq[ch] = seq + 1
+        try:
+            self._writer.add_message(ch, int(t_ns), data, int(t_ns), sequence=seq)
+            self.messages += 1
+            now = time.monotonic()
+            if self._chunk_started is None:
+                self._chunk_started = now
+            elif now - self._chunk_started >= self.chunk_seconds:
+                self._flush_locked()
+        except (OSError, ValueError) as exc:
+            self._fail(exc)
 
     def _flush_locked(self) -> None:
         self._writer.flush()          # closes the chunk (with its CRC) and writes it out
@@ -185,8 +222,23 @@ class McapLog:
         self._add(topic, t_ns, json.dumps(data, separators=(",", ":"), default=_json_default)
                   .encode())
 
+    def estimate_marker(self, t_ns: int, x: float, y: float, status: str) -> None:
+        """The estimate as an entity coloured by its status; a frame without a position shows
+        the last one in the lost colour."""
+        if math.isfinite(x) and math.isfinite(y):
+            self._last_xy = (float(x), float(y))
+        elif self._last_xy is None:
+            return
+        x, y = self._last_xy
+        rgba = scene.STATUS_COLOURS.get(status, scene.STATUS_COLOURS["lost"])
+        self._add(topics.EST_MARKER, t_ns,
+                  scene.marker("estimate", t_ns, x, y, rgba).SerializeToString())
+
     def ground_truth(self, t_ns: int, truth) -> None:
         self.pose(t_ns, truth.x, truth.y, truth.heading_deg, topic=topics.LOG_GROUND_TRUTH_POSE)
+        self._add(topics.GROUND_TRUTH_MARKER, t_ns, scene.marker(
+            "ground_truth", t_ns, truth.x, truth.y, scene.TRUTH_COLOUR, truth.heading_deg)
+            .SerializeToString())
         self.json(topics.LOG_GROUND_TRUTH_INFO, t_ns, {
             "deck": truth.deck, "scene": truth.scene, "frame": truth.frame,
             "heading_deg": truth.heading_deg})

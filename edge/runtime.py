@@ -229,6 +229,7 @@ class Runtime:
         if self.log is not None:
             if known:
                 self.log.pose(t_ns, est.x, est.y, None)
+            self.log.estimate_marker(t_ns, est.x, est.y, est.status)
             self.log.json(topics.EST_DECK, t_ns, {"deck": est.deck, "deck_index": est.deck_index,
                                                   "switched": est.deck_switched})
             status = {"status": est.status, "confidence": round(est.confidence, 4),
@@ -259,6 +260,7 @@ class Runtime:
         if self.log is not None:
             self.log.json(topics.EST_STATUS, t_ns, {"status": "lost", "confidence": 0.0,
                                                     "reason": reason})
+            self.log.estimate_marker(t_ns, math.nan, math.nan, "lost")
         self._send(t_ns, math.nan, math.nan, None, 0.0, "lost", 0.0)
 
     def _state(self) -> protocol.State:

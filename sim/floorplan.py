@@ -62,3 +62,31 @@ def draw_all(vessel, runs, out_dir: Path) -> list[Path]:
         cv2.imwrite(str(p), draw_deck(vessel, runs, level))
         paths.append(p)
     return paths
+
+
+def wall_segments(vessel, level: str) -> np.ndarray:
+    """The deck's walls as line segments [n, 2, 2], deck-local metres: the edges between cells
+    of the room grid that belong to different rooms (the edge of the house included), merged
+    along each grid line, and the hull outline the PNG draws too."""
+    g = vessel.grid
+    rooms = g.grid[g.levels.index(level)]
+    res, segs = g.RES, []
+    for axis in (0, 1):    # 0: walls across x (edges between columns), 1: across y (rows)
+        r = rooms if axis == 0 else rooms.T
+        pad = np.zeros((r.shape[0], 1), r.dtype)
+        diff = np.diff(np.concatenate([pad, r, pad], axis=1), axis=1) != 0   # [rows, cols + 1]
+        for k in np.flatnonzero(diff.any(axis=0)):
+            run = np.diff(np.concatenate([[0], diff[:, k].astype(np.int8), [0]]))
+            for a, b in zip(np.flatnonzero(run == 1), np.flatnonzero(run == -1)):
+                if b - a < 2:       # a single cell: raster noise, not a wall
+                    continue
+                if axis == 0:
+                    x = g.x0 + k * res
+                    segs.append(((x, g.y0 + a * res), (x, g.y0 + b * res)))
+                else:
+                    y = g.y0 + k * res
+                    segs.append(((g.x0 + a * res, y), (g.x0 + b * res, y)))
+    x0, x1 = -vessel.Lo, vessel.X1 + 0.5
+    hull = [(x0, -HULL_HALF), (x1, -HULL_HALF), (x1, HULL_HALF), (x0, HULL_HALF)]
+    segs += [(hull[i], hull[(i + 1) % 4]) for i in range(4)]
+    return np.array(segs, np.float64).reshape(-1, 2, 2)

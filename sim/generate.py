@@ -27,7 +27,8 @@ from proteus_edge.core.allocator import keep_freed_memory
 from proteus_edge.core.args import parse_size
 from proteus_edge.core.errors import UserError
 from proteus_edge.core.report import progress, write_json
-from proteus_edge.core.ship import XHZ_DECKS
+from proteus_edge.core.scene import plans_from_map
+from proteus_edge.core.ship import XHZ_DECKS, deck_exits
 from proteus_edge.core.xhz import frame_filename
 from proteus_edge.sim import camera, difficulty, floorplan, presets
 from proteus_edge.sim.render import RenderScene, render_pano
@@ -202,7 +203,9 @@ def main(preset: str, seed: int, out: str | Path, size: tuple[int, int] | None =
 
     writers_x = {r.name: XHZRunWriter(out / "survey" if r.kind == "survey" else out / "runs" / r.name)
                  for r in runs}
-    writers_m = {r.name: McapRunWriter(out / "recordings" / f"{r.name}.mcap", r.name) for r in runs}
+    scene = (XHZ_DECKS, vessel_plans(vessel, runs, stride))
+    writers_m = {r.name: McapRunWriter(out / "recordings" / f"{r.name}.mcap", r.name, scene)
+                 for r in runs}
     render_s = {r.name: 0.0 for r in runs}
     frame_s = {r.name: 0.0 for r in runs}
     cpu_s = {r.name: 0.0 for r in runs}
@@ -287,6 +290,20 @@ def _loadavg() -> list[float] | None:
         return [round(x, 2) for x in os.getloadavg()]
     except OSError:
         return None
+
+
+def vessel_plans(vessel, runs, stride: int) -> list:
+    """The recordings' map scene: the vessel's walls, the survey's rendered positions as the
+    references and the survey's deck exits (as export computes them from the same labels)."""
+    survey = next((r for r in runs if r.kind == "survey"), None)
+    rows = [label_fields(survey, p) for p in survey.poses[::stride]] if survey else []
+    xy = np.array([(r["x"], r["y"]) for r in rows], np.float64).reshape(-1, 2)
+    deck = np.array([XHZ_DECKS.by_name(r["deck"]).index for r in rows], np.int64)
+    exits = deck_exits(xy, np.array([r["deck"] for r in rows]),
+                       np.array([r["timestamp_ms"] for r in rows], np.int64),
+                       np.array([r["scene_id"] for r in rows])) if rows else {}
+    walls = {d.name: floorplan.wall_segments(vessel, d.name) for d in XHZ_DECKS.decks}
+    return plans_from_map(XHZ_DECKS, xy, deck, exits, walls)
 
 
 def label_fields(run, p) -> dict:

@@ -1,6 +1,7 @@
 """Output writers: the XHZ layout (labels through proteus_edge.core.xhz.SceneWriter) and one MCAP
-camera log per run (foxglove.CompressedImage panoramas + ground truth), written like a real
-camera log: chunked, CRCs on, log_time = publish_time = capture time in integer nanoseconds."""
+camera log per run (foxglove.CompressedImage panoramas + ground truth, and the vessel's scene:
+core/scene.py, written once before the first frame), written like a real camera log: chunked,
+CRCs on, log_time = publish_time = capture time in integer nanoseconds."""
 from __future__ import annotations
 
 import json
@@ -9,10 +10,13 @@ import os
 from pathlib import Path
 
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
+from proteus_edge.core import scene as fscene
 from proteus_edge.core import topics
 from proteus_edge.core.xhz import SceneWriter
 
@@ -45,7 +49,8 @@ class McapRunWriter:
     """One run's camera log. Written to `<path>.partial` and renamed on close, so a crash
     never leaves a file that looks complete."""
 
-    def __init__(self, path: Path, run: str):
+    def __init__(self, path: Path, run: str, scene: tuple | None = None):
+        """`scene`: (DeckTable, [core.scene.DeckPlan]) to write before the first frame."""
         self.path = Path(path)
         self.tmp = self.path.with_name(self.path.name + ".partial")
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -64,7 +69,14 @@ class McapRunWriter:
                                                 metadata={"run": run})
         self._ch_pose = self._w.register_channel(topics.GROUND_TRUTH_POSE, "protobuf", pose_schema)
         self._ch_info = self._w.register_channel(topics.GROUND_TRUTH_INFO, "json", info_schema)
+        scene_schema = register_schema(self._w, SceneUpdate)
+        self._ch_scene = self._w.register_channel(topics.MAP_SCENE, "protobuf", scene_schema)
+        self._ch_marker = self._w.register_channel(topics.GROUND_TRUTH_MARKER, "protobuf",
+                                                   scene_schema)
+        self._ch_frames = self._w.register_channel(topics.MAP_FRAMES, "protobuf",
+                                                   register_schema(self._w, FrameTransforms))
         self._w.add_metadata("proteus.run", {"run": run})
+        self._scene = scene
         self._seq = 0
         self.count = 0
 
@@ -80,8 +92,17 @@ class McapRunWriter:
         pose.pose.orientation.w, pose.pose.orientation.z = math.cos(half), math.sin(half)
         info = json.dumps({"deck": deck, "scene": scene, "frame": int(frame),
                            "heading_deg": round(float(heading_deg), 3)}).encode()
-        for ch, data in ((self._ch_img, img.SerializeToString()),
-                         (self._ch_pose, pose.SerializeToString()), (self._ch_info, info)):
+        messages = [(self._ch_img, img.SerializeToString()),
+                    (self._ch_pose, pose.SerializeToString()), (self._ch_info, info),
+                    (self._ch_marker, fscene.marker("ground_truth", t_ns, x, y, fscene.TRUTH_COLOUR,
+                                                    heading_deg).SerializeToString())]
+        if self._scene is not None:
+            decks, plans = self._scene
+            self._scene = None
+            messages = [(self._ch_frames, fscene.frame_transforms(decks, t_ns).SerializeToString()),
+                        (self._ch_scene, fscene.map_scene(plans, t_ns).SerializeToString())
+                        ] + messages
+        for ch, data in messages:
             self._w.add_message(ch, log_time=int(t_ns), data=data, publish_time=int(t_ns),
                                 sequence=self._seq)
         self._seq += 1

@@ -37,8 +37,10 @@ def mcap_check():
     binary = CHECKER_TARGET / "release" / "mcap-check"
     assert binary.is_file()
 
-    def check(path) -> dict:
-        out = subprocess.run([str(binary), str(path)], capture_output=True, text=True,
+    def check(path, dump=()) -> dict:
+        """`dump`: topics whose messages and schemas come back raw, under "dump"."""
+        args = [a for topic in dump for a in ("--dump", topic)]
+        out = subprocess.run([str(binary), str(path), *args], capture_output=True, text=True,
                              timeout=120)
         report = json.loads(out.stdout)
         assert (out.returncode == 0) == report["ok"], out

@@ -59,7 +59,7 @@ def test_log_has_foxglove_pose_json_status_and_ground_truth(tmp_path, mcap_check
     gt = [m[2] for m in messages if m[0] == topics.LOG_GROUND_TRUTH_INFO]
     assert gt[0] == {"deck": "L2", "scene": "008", "frame": 0, "heading_deg": 90.0}
     rust = mcap_check(path)
-    assert rust["ok"] and rust["summary_present"] and rust["messages"] == len(messages) == 41
+    assert rust["ok"] and rust["summary_present"] and rust["messages"] == len(messages) == 51
     assert rust["topics"][topics.EST_POSE] == 10 and rust["topics"][topics.THUMBNAIL] == 1
     assert rust["chunk_crcs_checked"] == rust["chunks"] >= 1
 

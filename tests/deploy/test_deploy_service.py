@@ -51,6 +51,12 @@ def test_logs_rotate_by_age_and_every_file_is_complete(tmp_path):
     files = sorted((tmp_path / "logs").glob("proteus-*.mcap"))
     assert len(files) >= 3
     assert sum(_poses(f) for f in files) == report["processed"] > 0   # nothing lost at rotation
+    for f in files:          # every file with frames draws the ship: the map scene, once, first
+        with open(f, "rb") as fh:
+            topics = [c.topic for _, c, _ in make_reader(fh).iter_messages(
+                topics=["/map/scene", "/localization/pose"])]
+        if topics:
+            assert topics[0] == "/map/scene" and topics.count("/map/scene") == 1, f
 
 
 def test_retention_removes_old_logs_never_the_open_one(tmp_path):

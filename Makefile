@@ -21,12 +21,13 @@ $(STAMP): pyproject.toml
 	@touch $@
 
 # Debian packages the tests use for real: sshd + rsync (flashing over SSH), cmake + ninja (C),
-# clang (the parser's libFuzzer test), systemd-analyze (the unit's verify and sandbox score).
+# clang (the parser's libFuzzer test), systemd-analyze (the unit's verify and sandbox score),
+# arm-none-eabi-gcc + newlib (the C decoder's Cortex-M footprint test). cmd:pkg[,pkg...]
 SYSDEPS := sshd:openssh-server rsync:rsync cmake:cmake ninja:ninja-build clang:clang \
-           systemd-analyze:systemd
+           systemd-analyze:systemd arm-none-eabi-gcc:gcc-arm-none-eabi,libnewlib-arm-none-eabi
 sysdeps:
 	@missing=""; for d in $(SYSDEPS); do cmd=$${d%%:*}; pkg=$${d#*:}; \
-	  command -v $$cmd >/dev/null 2>&1 || [ -x /usr/sbin/$$cmd ] || missing="$$missing $$pkg"; done; \
+	  command -v $$cmd >/dev/null 2>&1 || [ -x /usr/sbin/$$cmd ] || missing="$$missing $$(echo $$pkg | tr , ' ')"; done; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ]; then echo "installing:$$missing"; \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
@@ -39,7 +40,8 @@ test-py: venv
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # The portable C decoder of the firmware bridge, built with warnings as errors and sanitizers;
-# ctest also fuzzes the parser for 10 s (and fails where clang cannot build the fuzz target).
+# ctest also fuzzes the parser for 10 s (and fails where clang cannot build the fuzz target) and
+# cross-builds it for Cortex-M0+/M4 against its footprint budget.
 test-c: sysdeps
 	cmake -S firmware_bridge/c -B build/firmware_bridge -G Ninja -DCMAKE_BUILD_TYPE=Debug >/dev/null
 	cmake --build build/firmware_bridge

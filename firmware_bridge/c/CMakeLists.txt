@@ -52,6 +52,14 @@ add_test(NAME freestanding_symbols
          COMMAND ${CMAKE_COMMAND} -DNM=${CMAKE_NM} "-DOBJECTS=$<TARGET_OBJECTS:proteus_fb_freestanding>"
                  -P ${CMAKE_CURRENT_SOURCE_DIR}/tests/check_symbols.cmake)
 
+# The library as a microcontroller builds it: cross-built for Cortex-M0+ and Cortex-M4 with
+# arm-none-eabi-gcc (`make sysdeps` installs it), failing above the footprint budget that
+# PROTOCOL.md states, and failing (not skipped) where the cross compiler is missing.
+find_program(PFB_ARM_CC arm-none-eabi-gcc DOC "cross compiler for the Cortex-M footprint test")
+add_test(NAME mcu_footprint
+         COMMAND ${CMAKE_COMMAND} -DCC=${PFB_ARM_CC} -DSRC=${CMAKE_CURRENT_SOURCE_DIR}
+                 -DOUT=${CMAKE_CURRENT_BINARY_DIR}/mcu -P ${CMAKE_CURRENT_SOURCE_DIR}/mcu/footprint.cmake)
+
 # The example firmware replays the golden frames (with garbage between them) from a file.
 add_test(NAME golden_stream_write
          COMMAND test_proteus_fb --write-stream ${CMAKE_CURRENT_BINARY_DIR}/golden_stream.bin)

@@ -26,7 +26,10 @@ def register(sub) -> None:
                           "which `make demo` builds)")
     add_trust_options(run)
     run.add_argument("--source", required=True,
-                     help="replay.mcap | a pano folder | v4l2:/dev/videoN | video file | oak:[id]")
+                     help="replay.mcap | a pano folder | v4l2:/dev/videoN | video file | oak:[id]; "
+                          "a V4L2 camera's mode, quoted for the shell: 'v4l2:/dev/video0?width=1280"
+                          "&height=720&fps=30&fourcc=MJPG' (what the driver set is reported; "
+                          "another mode than asked is refused)")
     run.add_argument("--log", default=None, help="write the run log (MCAP, Foxglove schemas)")
     run.add_argument("--serial", default=None,
                      help="serial feed, pyserial URL: /dev/ttyUSB0@115200, loop://, a pty path")

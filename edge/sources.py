@@ -5,7 +5,8 @@
     replay.mcap            MCAP replay (source_mcap), unfinished files included
     DIR                    an XHZ dataset root, a scene folder, a pano/ folder, or a sim output
                            folder with survey/ (source_folder)
-    v4l2:/dev/videoN       a V4L2 camera through OpenCV (source_v4l2)
+    v4l2:/dev/videoN       a V4L2 camera through OpenCV (source_v4l2); options choose its mode:
+                           v4l2:/dev/video0?width=1280&height=720&fps=30&fourcc=MJPG
     file.mp4 (…)           a video file through OpenCV (source_v4l2)
     oak: / oak:<id>        a Luxonis OAK camera through depthai, optional extra (source_oak)
 
@@ -77,11 +78,12 @@ class SourceStats:
     bad_messages: int = 0          # recording messages (ground truth) that were unusable, skipped
     truncated: bool = False        # an MCAP recording ended mid-record (unfinished file)
     notes: list[str] = field(default_factory=list)
+    mode: dict | None = None       # a camera's mode as its driver set it (fourcc, size, fps)
 
     def to_dict(self) -> dict:
         return {"frames": self.frames, "decode_failures": self.decode_failures,
                 "bad_messages": self.bad_messages, "truncated": self.truncated,
-                "notes": self.notes[-20:]}
+                "notes": self.notes[-20:], "mode": self.mode}
 
 
 class CameraLost(Exception):
@@ -198,6 +200,33 @@ class Pacer:
         while due > now and not self.closed():
             time.sleep(min(due - now, 0.2))
             now = time.monotonic()
+
+
+def split_options(spec: str, base: str, accepted: dict) -> tuple[str, dict]:
+    """`base` is `spec` without its prefix, e.g. `/dev/video0?width=1280&fps=30`: returns
+    ('/dev/video0', {'width': 1280, 'fps': 30}). `accepted` maps each key to a parser that
+    raises ValueError saying what it accepts; an unknown, repeated or empty key, or a value
+    its parser refuses, is a UserError naming the key and what is accepted."""
+    path, sep, query = base.partition("?")
+    options: dict = {}
+    if not sep:
+        return path, options
+    keys = ", ".join(accepted)
+    for item in query.split("&"):
+        key, eq, value = item.partition("=")
+        key = key.strip().lower()
+        if key not in accepted:
+            what = f"unknown option {key!r}" if key else "an empty option"
+            raise UserError(f"--source {spec}: {what} (accepted: {keys}, as ?key=value&key=value)")
+        if not eq or not value.strip():
+            raise UserError(f"--source {spec}: {key} has no value (give {key}=VALUE)")
+        if key in options:
+            raise UserError(f"--source {spec}: {key} is given twice")
+        try:
+            options[key] = accepted[key](value.strip())
+        except ValueError as exc:
+            raise UserError(f"--source {spec}: {key}={value}: {exc}") from None
+    return path, options
 
 
 # ------------------------------------------------------------------ panorama decoding

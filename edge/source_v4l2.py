@@ -48,13 +48,13 @@ OPENCV_FOURCCS = ("MJPG", "JPEG", "YUYV", "UYVY", "NV12", "NV21", "YU12", "YV12"
 
 
 def _side(text: str) -> int:
-    if not text.isdigit() or not 1 <= int(text) <= MAX_SIDE:
+    if not (text.isascii() and text.isdigit()) or not 1 <= int(text) <= MAX_SIDE:
         raise ValueError(f"give a whole number of pixels, 1 to {MAX_SIDE}")
     return int(text)
 
 
 def _fps(text: str) -> int:
-    if not text.isdigit() or not 1 <= int(text) <= MAX_FPS:
+    if not (text.isascii() and text.isdigit()) or not 1 <= int(text) <= MAX_FPS:
         raise ValueError(f"give a whole number of frames per second, 1 to {MAX_FPS}")
     return int(text)
 

@@ -92,6 +92,7 @@ def test_options_are_parsed_in_one_place():
     ("width=1280&height=99999", "height=99999: give a whole number of pixels, 1 to 16384"),
     ("fps=29.97", "fps=29.97: give a whole number of frames per second, 1 to 1000"),
     ("fps=thirty", "fps=thirty: give a whole number of frames per second"),
+    ("fps=³", "fps=³: give a whole number of frames per second"),
     ("fourcc=H264", "fourcc=H264: give a pixel format OpenCV reads from V4L2: MJPG, JPEG, YUYV"),
     ("fourcc=MJPEG", "fourcc=MJPEG: give a pixel format"),
     ("width=1280", "give width and height together"),

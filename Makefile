@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
-EXTRAS := train,sim,mavlink,test
+EXTRAS := train,sim,mavlink,oak,test
 PYTEST_ARGS ?=
 # No wheel cache: torch's CUDA wheels are ~5 GB, and a cached copy beside the installed one
 # adds gigabytes to what a clean install writes (a CI run once failed on a full disk).

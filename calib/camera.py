@@ -46,6 +46,8 @@ class CameraModel:
     reprojection_error_px: float | None = None   # RMS over all board corners
     mount_yaw_deg: float = 0.0
     mount_pitch_deg: float | None = None
+    device_id: str | None = None    # where a factory calibration came from (an OAK's id
+    socket: str | None = None       # and camera socket, e.g. CAM_A)
 
     def __post_init__(self):
         self.K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
@@ -122,7 +124,9 @@ class CameraModel:
                                           else float(self.reprojection_error_px)),
                 "mount_yaw_deg": float(self.mount_yaw_deg),
                 "mount_pitch_deg": (None if self.mount_pitch_deg is None
-                                    else float(self.mount_pitch_deg))}
+                                    else float(self.mount_pitch_deg)),
+                **{k: v for k, v in (("device_id", self.device_id), ("socket", self.socket))
+                   if v is not None}}
 
     @classmethod
     def from_dict(cls, d, source: str = "camera") -> "CameraModel":
@@ -161,7 +165,13 @@ class CameraModel:
             pitch = _number(pitch, bad, "mount_pitch_deg")
             if not -90.0 <= pitch <= 90.0:
                 raise bad(f"mount_pitch_deg must be within [-90, 90], got {pitch}")
-        return cls(model, width, height, K, dist, err, yaw, pitch)
+        origin = {}
+        for key in ("device_id", "socket"):
+            if d.get(key) is not None:
+                if not isinstance(d[key], str):
+                    raise bad(f"{key} must be a string, got {d[key]!r}")
+                origin[key] = d[key]
+        return cls(model, width, height, K, dist, err, yaw, pitch, **origin)
 
     def save_yaml(self, path, ship_frame=None) -> Path:
         """Write calib.yaml (atomically), with the ship frame if given."""
@@ -266,6 +276,48 @@ def undistort_to_crop(camera: CameraModel, spec: CropSpec) -> CameraCrop:
     uv = np.where(valid[..., None], uv, -10.0).astype(np.float32)   # outside -> border colour
     map1, map2 = cv2.convertMaps(uv[..., 0], uv[..., 1], cv2.CV_16SC2)
     return CameraCrop(out, map1, map2, valid, (camera.width, camera.height))
+
+
+# -- an OAK's factory calibration -------------------------------------------------------------
+def camera_from_oak(calibration, size: tuple[int, int], socket: str = "CAM_A",
+                    mount_yaw_deg: float = 0.0, mount_pitch_deg: float | None = None,
+                    device_id: str | None = None) -> CameraModel:
+    """The camera model of an OAK's factory calibration (`calibration`, a
+    dai.CalibrationHandler) for the image the `oak:` source delivers: `socket`'s camera at
+    output `size`, scaled and centre-cropped as ImgResizeMode.CROP does (depthai's
+    getCameraIntrinsics with keepAspectRatio)."""
+    from proteus_edge.core.oak import import_depthai
+
+    dai = import_depthai("--from-oak")
+    board_socket = getattr(dai.CameraBoardSocket, socket, None)
+    if board_socket is None or not isinstance(board_socket, dai.CameraBoardSocket):
+        raise UserError(f"--socket {socket}: not a camera socket (CAM_A is the colour camera)")
+    if not calibration.hasCameraCalibration(board_socket):
+        raise UserError(f"the OAK's calibration has no intrinsics for {socket}: calibrate it "
+                        "with a checkerboard (calib camera --images ...)")
+    width, height = size
+    K = np.array(calibration.getCameraIntrinsics(board_socket, width, height,
+                                                 keepAspectRatio=True), dtype=np.float64)
+    kind = calibration.getDistortionModel(board_socket)
+    dist = np.array(calibration.getDistortionCoefficients(board_socket), dtype=np.float64)
+    if kind == dai.CameraModel.Fisheye:
+        model, dist = "fisheye", dist[:4]
+    elif kind == dai.CameraModel.Perspective:
+        model = "pinhole"
+        if len(dist) > 12:
+            if np.any(dist[12:] != 0):
+                raise UserError(f"the OAK's {socket} calibration uses a tilted-sensor model "
+                                "(taux, tauy), which proteus-edge does not support")
+            dist = dist[:12]
+        # the shortest of OpenCV's lengths that keeps every non-zero coefficient
+        length = next(n for n in PINHOLE_DIST_LENGTHS if n >= len(dist) or
+                      not np.any(dist[n:] != 0))
+        dist = np.pad(dist, (0, max(0, length - len(dist))))[:length]
+    else:
+        raise UserError(f"the OAK's {socket} calibration uses the {kind.name} model; "
+                        "proteus-edge reads Perspective and Fisheye")
+    return CameraModel(model, width, height, K, dist, None, float(mount_yaw_deg),
+                       mount_pitch_deg, device_id=device_id, socket=socket)
 
 
 # -- checkerboard calibration -----------------------------------------------------------------

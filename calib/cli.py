@@ -15,11 +15,19 @@ def register(subparsers) -> None:
     calib = subparsers.add_parser("calib", help="camera calibration and panorama crop geometry")
     sub = calib.add_subparsers(dest="calib_command", metavar="CALIB_COMMAND", required=True)
 
-    cam = sub.add_parser("camera", help="calibrate a camera from checkerboard images -> calib.yaml")
-    cam.add_argument("--images", required=True, type=Path, help="folder of checkerboard images")
-    cam.add_argument("--board", required=True, help="inner corners COLSxROWS, e.g. 9x6")
-    cam.add_argument("--square", required=True, type=float, help="square size in metres")
-    cam.add_argument("--model", choices=("pinhole", "fisheye"), default="pinhole")
+    cam = sub.add_parser("camera", help="calibrate a camera from checkerboard images, or read "
+                         "an OAK's factory calibration -> calib.yaml")
+    cam.add_argument("--images", type=Path, help="folder of checkerboard images")
+    cam.add_argument("--board", help="inner corners COLSxROWS, e.g. 9x6")
+    cam.add_argument("--square", type=float, help="square size in metres")
+    cam.add_argument("--model", choices=("pinhole", "fisheye"), default=None,
+                     help="checkerboard: the lens model (default pinhole)")
+    cam.add_argument("--from-oak", nargs="?", const="", default=None, metavar="ID",
+                     help="no checkerboard: the attached OAK's factory calibration (the first "
+                     "OAK, or the one with this device id)")
+    cam.add_argument("--size", default=None, metavar="WxH",
+                     help="with --from-oak: the image size the oak: source delivers (default "
+                     "640x480, its default)")
     cam.add_argument("--mount-yaw", type=float, default=0.0, metavar="DEG",
                      help="camera azimuth from the robot's forward axis, clockwise (default 0)")
     cam.add_argument("--mount-pitch", type=float, default=None, metavar="DEG",
@@ -48,6 +56,16 @@ def register(subparsers) -> None:
 
 def run_camera(args: argparse.Namespace) -> int:
     from proteus_edge.calib.camera import calibrate, parse_board
+    if args.from_oak is not None:
+        return _camera_from_oak(args)
+    missing = [flag for flag, value in (("--images", args.images), ("--board", args.board),
+                                        ("--square", args.square)) if value is None]
+    if missing:
+        raise UserError(f"calib camera needs {', '.join(missing)} (checkerboard images), or "
+                        "--from-oak for an OAK's factory calibration")
+    if args.size is not None:
+        raise UserError("--size goes with --from-oak; a checkerboard calibration has the "
+                        "images' size")
     board = parse_board(args.board)
     if not args.images.is_dir():
         raise UserError(f"--images {args.images} is not a directory")
@@ -55,7 +73,7 @@ def run_camera(args: argparse.Namespace) -> int:
     if not paths:
         raise UserError(f"no images ({', '.join(sorted(IMAGE_SUFFIXES))}) in {args.images}")
     result = calibrate(progress(paths, len(paths), "finding the board"), board, args.square,
-                       model=args.model, mount_yaw_deg=args.mount_yaw,
+                       model=args.model or "pinhole", mount_yaw_deg=args.mount_yaw,
                        mount_pitch_deg=args.mount_pitch)
     cam = result.camera
     cam.save_yaml(args.out)
@@ -69,6 +87,31 @@ def run_camera(args: argparse.Namespace) -> int:
     report = result.report()
     report.update(board=list(board), square_m=args.square, out=str(args.out))
     write_json(args.json, report)
+    return 0
+
+
+def _camera_from_oak(args: argparse.Namespace) -> int:
+    from proteus_edge.calib.camera import camera_from_oak
+    from proteus_edge.core.oak import DEFAULT_SIZE, read_calibration
+
+    given = [flag for flag, value in (("--images", args.images), ("--board", args.board),
+                                      ("--square", args.square), ("--model", args.model))
+             if value is not None]
+    if given:
+        raise UserError(f"--from-oak reads the lens model and intrinsics from the device; "
+                        f"drop {', '.join(given)}")
+    size = DEFAULT_SIZE if args.size is None else parse_size(args.size, minimum=16)
+    calibration, device_id = read_calibration(args.from_oak)
+    cam = camera_from_oak(calibration, size, mount_yaw_deg=args.mount_yaw,
+                          mount_pitch_deg=args.mount_pitch, device_id=device_id)
+    cam.save_yaml(args.out)
+    fx, fy = cam.focal_px
+    print(f"OAK {device_id} {cam.socket} factory calibration at {size[0]}x{size[1]}: "
+          f"{cam.model} fx={fx:.2f} fy={fy:.2f} cx={cam.K[0, 2]:.2f} cy={cam.K[1, 2]:.2f} px; "
+          f"wrote {args.out} (run with --source "
+          + (f"oak:{device_id}" if size == DEFAULT_SIZE else
+             f"'oak:{device_id}?width={size[0]}&height={size[1]}'") + ")")
+    write_json(args.json, {"camera": cam.to_dict(), "out": str(args.out)})
     return 0
 
 

@@ -1,36 +1,72 @@
-"""Luxonis OAK cameras through depthai (the optional `[oak]` extra).
+"""Luxonis OAK cameras through depthai 3 (the optional `[oak]` extra).
 
-`oak:` opens the first attached device, `oak:<device-id>` (MxId or name) a given one. depthai is
-imported only here, and the attached devices are probed first: a bare `dai.Pipeline()` with no
-device waits ~10 s and then raises, which is no way to tell a user that nothing is plugged in.
-A device that disconnects mid-run (depthai raises from the queue) or stops sending is lost;
-the runtime reopens it (`reopen`: probe again, by its id, and start the pipeline).
+`oak:` opens the first attached device, `oak:<id>` (device id, USB port name or IP) a given
+one; `?width=W&height=H&fps=F` sets the one output requested from the colour camera (default
+640x480 at 15 fps; the size must be the bundle's calib.yaml, see `calib camera --from-oak`).
+
+The device is found first (core/oak.py), then opened by its id, and only then is the
+pipeline built on it: a Camera node on the colour socket (CAM_A) with one BGR
+output, scaled and centre-cropped to the size (ImgResizeMode.CROP, which is what
+CalibrationHandler.getCameraIntrinsics(keepAspectRatio=True) describes), read through a
+non-blocking queue of depth 1 (the newest frame wins). Frame times are the device's capture
+times (mid-exposure) on the host's monotonic clock: depthai keeps the device clock synced to
+`dai.Clock`, which is the host's steady clock.
+
+depthai's own reconnection is turned off: a device that is unplugged or resets closes its
+queue or stops the pipeline, this source raises CameraLost, and the runtime reopens it
+(`reopen`: find the same device id again, open it, start the pipeline) with its backoff, the
+one mechanism every live camera shares.
 """
 from __future__ import annotations
 
+import math
 import time
+from datetime import timedelta
 from typing import Iterator
+from urllib.parse import parse_qsl
 
-from proteus_edge.edge.sources import CameraLost, Frame, FrameSource
 from proteus_edge.core.errors import UserError
+from proteus_edge.core.oak import DEFAULT_SIZE, find_device, first_line, import_depthai
+from proteus_edge.edge.sources import CameraLost, Frame, FrameSource
 
-PREVIEW_SIZE = (1280, 720)
-
-
-def _import_depthai():
-    try:
-        import depthai as dai  # noqa: PLC0415 - optional extra
-    except ImportError:
-        raise UserError("oak: sources need depthai, which is not installed: "
-                        "pip install proteus-edge[oak]") from None
-    return dai
+DEFAULT_FPS = 15.0             # above the runtime's rate (5 Hz), so the newest frame is fresh
+MAX_FPS = 60.0
+POLL = timedelta(milliseconds=100)   # one wait on the queue; silence is timed by the base class
 
 
-def _device_id(info) -> str:
-    for attr in ("getDeviceId", "getMxId"):
-        if hasattr(info, attr):
-            return str(getattr(info, attr)())
-    return str(getattr(info, "mxid", getattr(info, "name", "?")))
+def parse_spec(spec: str) -> tuple[str, tuple[int, int], float]:
+    """'oak:[ID][?width=W&height=H&fps=F]' -> (ID or '', (W, H), F)."""
+    body = spec[len("oak:"):] if spec.startswith("oak:") else ""
+    wanted, _, query = body.partition("?")
+    options = dict(parse_qsl(query, keep_blank_values=True))
+    unknown = sorted(set(options) - {"width", "height", "fps"})
+    if unknown:
+        raise UserError(f"--source {spec}: unknown option {unknown[0]!r} "
+                        "(oak: takes width, height and fps)")
+    if ("width" in options) != ("height" in options):
+        raise UserError(f"--source {spec}: give width and height together")
+    size = DEFAULT_SIZE
+    if "width" in options:
+        try:
+            size = (int(options["width"]), int(options["height"]))
+        except ValueError:
+            size = (0, 0)
+        if min(size) < 16 or size[0] % 2 or size[1] % 2:
+            raise UserError(f"--source {spec}: width and height must be even numbers of "
+                            "pixels, at least 16")
+    fps = DEFAULT_FPS
+    if "fps" in options:
+        try:
+            fps = float(options["fps"])
+        except ValueError:
+            fps = math.nan
+        if not 0 < fps <= MAX_FPS:
+            raise UserError(f"--source {spec}: fps must be a number in (0, {MAX_FPS:g}]")
+    return wanted, size, fps
+
+
+def _ns(stamp: timedelta) -> int:
+    return ((stamp.days * 86400 + stamp.seconds) * 1_000_000 + stamp.microseconds) * 1000
 
 
 class OakSource(FrameSource):
@@ -39,77 +75,90 @@ class OakSource(FrameSource):
 
     def __init__(self, spec: str, **kwargs):
         super().__init__(spec, **kwargs)
-        self.dai = _import_depthai()
-        self.wanted = spec[len("oak:"):] if spec.startswith("oak:") else ""
-        self.device_info = self._probe()
-        self.device = None
-        self.queue = None
+        self.wanted, self.size, self.fps = parse_spec(spec)
+        self.dai = import_depthai(f"--source {spec}")
+        self.device = self.pipeline = self.queue = None
         self.index = 0
+        info = find_device(self.dai, self.wanted, f"--source {spec}")
+        self.device_id = info.getDeviceId()       # a reopen looks for this same device
+        try:
+            self._connect(info)
+        except Exception as exc:
+            raise UserError(f"--source {spec}: cannot start OAK {self.device_id} "
+                            f"({first_line(exc)})") from None
 
-    def _probe(self):
-        """The attached device to open: the wanted one, or the first."""
-        available = list(self.dai.Device.getAllAvailableDevices())
-        if not available:
-            raise UserError("oak: no OAK device is attached (check the USB cable and "
-                            "`lsusb | grep 03e7`)")
-        if not self.wanted:
-            return available[0]
-        matches = [d for d in available
-                   if _device_id(d) == self.wanted or getattr(d, "name", None) == self.wanted]
-        if not matches:
-            ids = ", ".join(_device_id(d) for d in available)
-            raise UserError(f"oak:{self.wanted}: no such device attached (attached: {ids})")
-        return matches[0]
+    # -- the device side: everything here talks to the OAK ------------------------------------
+    def _connect(self, info) -> None:
+        """Open the device by `info`, build the pipeline on it and start it."""
+        dai = self.dai
+        self.device = dai.Device(info)
+        try:
+            self.device.setMaxReconnectionAttempts(0)     # the runtime reopens, not depthai
+            self.pipeline = dai.Pipeline(self.device)
+            camera = self.pipeline.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_A)
+            output = camera.requestOutput(self.size, dai.ImgFrame.Type.BGR888i,
+                                          dai.ImgResizeMode.CROP, self.fps)
+            self.queue = output.createOutputQueue(maxSize=1, blocking=False)
+            self.pipeline.start()
+        except BaseException:
+            self._release()
+            raise
+
+    def _release(self) -> None:
+        """Stop the pipeline and close the device; a device already gone raises, ignored."""
+        pipeline, device = self.pipeline, self.device
+        self.pipeline = self.device = self.queue = None
+        for step in ((pipeline.stop if pipeline is not None else None),
+                     (device.close if device is not None else None)):
+            if step is not None:
+                try:
+                    step()
+                except Exception:
+                    pass
 
     def reopen(self) -> None:
-        self._close_device()
+        self._release()
         try:
-            self.device_info = self._probe()
-        except UserError as exc:
-            raise CameraLost(str(exc)) from None
-        self._start()
+            info = find_device(self.dai, self.device_id, f"--source {self.spec}")
+            self._connect(info)
+        except Exception as exc:
+            raise CameraLost(first_line(exc)) from None
 
-    def _start(self) -> None:
-        dai = self.dai
-        pipeline = dai.Pipeline()
-        cam = pipeline.create(dai.node.ColorCamera)
-        cam.setPreviewSize(*PREVIEW_SIZE)
-        cam.setInterleaved(False)
-        cam.setColorOrder(dai.ColorCameraProperties.ColorOrder.BGR)
-        out = pipeline.create(dai.node.XLinkOut)
-        out.setStreamName("rgb")
-        cam.preview.link(out.input)
-        self.device = dai.Device(pipeline, self.device_info)
-        self.queue = self.device.getOutputQueue("rgb", maxSize=1, blocking=False)
-
+    # -- frames --------------------------------------------------------------------------------
     def _frames(self) -> Iterator[Frame]:
-        if self.device is None:
-            self._start()
+        queue, pipeline = self.queue, self.pipeline     # close() may clear them meanwhile
+        if queue is None:
+            raise CameraLost(f"OAK {self.device_id} is not open")
+        offset = self.dai.CameraExposureOffset.MIDDLE
         while not self._closed:
-            packet = self.queue.tryGet()      # raises once the device is disconnected
+            try:
+                packet = queue.get(POLL)
+                running = pipeline.isRunning()
+            except Exception as exc:      # the queue closes when the device is lost
+                if self._closed:
+                    return
+                raise CameraLost(f"OAK {self.device_id} disconnected ({first_line(exc)})") from None
             if packet is None:
-                time.sleep(0.005)
+                if not running:
+                    raise CameraLost(f"OAK {self.device_id}: the pipeline stopped")
                 yield None                    # nothing yet: the base class times the silence
                 continue
-            image = packet.getCvFrame()
-            if image is None:
-                self.failed(f"oak frame {self.index}", "empty frame")
-                continue
-            yield Frame(time.monotonic_ns(), image, "perspective", None, None,
-                        source_id=f"oak#{self.index}")
+            index = self.index
             self.index += 1
-
-    def _close_device(self) -> None:
-        device, self.device, self.queue = self.device, None, None
-        if device is not None:
-            try:
-                device.close()
-            except Exception:   # a device that is already gone
-                pass
+            image = packet.getCvFrame()
+            if image is None or image.shape[1::-1] != self.size:
+                got = "empty" if image is None else f"{image.shape[1]}x{image.shape[0]}"
+                self.failed(f"oak frame {index}", f"{got}, not the {self.size[0]}x"
+                            f"{self.size[1]} requested")
+                continue
+            now = time.monotonic_ns()
+            stamp = _ns(packet.getTimestamp(offset))
+            yield Frame(stamp if 0 < stamp <= now else now, image, "perspective", None, None,
+                        source_id=f"oak:{self.device_id}#{packet.getSequenceNum()}")
 
     def close(self) -> None:
         super().close()
-        self._close_device()
+        self._release()
 
 
 def create(spec: str, speed=1.0, min_pano_width=None) -> OakSource:

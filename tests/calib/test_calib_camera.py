@@ -5,6 +5,7 @@ Rendering is exact per pixel: each (super-sampled) pixel is back-projected throu
 with OpenCV's own undistortPoints, the ray is intersected with the board plane and coloured by
 square parity. Nothing here uses calib/camera.py to make its ground truth.
 """
+import importlib.util
 import json
 import math
 
@@ -281,6 +282,8 @@ def test_calib_yaml_round_trip(tmp_path):
     ("camera: {model: pinhole, width: 640, height: 480, K: [[1,0,0],[0,1,0],[0,0,1]], "
      "dist: [0,0,0,0], mount_pitch_deg: 120}\n", "mount_pitch_deg must be within"),
     ("camera: {model: pinhole, width: 640, height: 480, K: [[1,0,0],[0,1,0],[0,0,1]], "
+     "dist: [0,0,0,0], socket: 1}\n", "socket must be a string"),
+    ("camera: {model: pinhole, width: 640, height: 480, K: [[1,0,0],[0,1,0],[0,0,1]], "
      "dist: [0,0,0,0]}\nship_frame: {cad: {units_per_metre: 0}}\n", "cad_units_per_metre"),
 ])
 def test_malformed_calib_yaml(tmp_path, text, message):
@@ -357,3 +360,137 @@ def test_cli_crop_and_undistort(tmp_path, capsys):
     assert main(["calib", "crop", "--pano", str(tmp_path / "missing.jpg"), "--yaw", "0",
                  "--out", str(tmp_path / "c.jpg")]) == 2
     assert "cannot read" in capsys.readouterr().err
+
+
+# -- an OAK's factory calibration -------------------------------------------------------------
+def _factory_calibration(dai, cam: CameraModel):
+    """A dai.CalibrationHandler holding `cam` as an OAK's EEPROM does: at the sensor's full
+    resolution (here twice the image size, scaled by depthai's convention, K x 2), the 14
+    perspective coefficients (or fisheye's 4), the model."""
+    handler = dai.CalibrationHandler()
+    socket = dai.CameraBoardSocket.CAM_A
+    full = cam.K.copy()
+    full[:2] *= 2.0
+    handler.setCameraIntrinsics(socket, full.tolist(), 2 * cam.width, 2 * cam.height)
+    if cam.model == "pinhole":
+        handler.setDistortionCoefficients(socket, list(np.pad(cam.dist, (0, 14 - len(cam.dist)))))
+        handler.setCameraType(socket, dai.CameraModel.Perspective)
+    else:
+        handler.setDistortionCoefficients(socket, list(cam.dist))
+        handler.setCameraType(socket, dai.CameraModel.Fisheye)
+    return handler
+
+
+def _sampled(cc) -> np.ndarray:
+    """The camera pixel each crop pixel samples, from the crop's remap tables."""
+    u, v = cv2.convertMaps(cc.map1, cc.map2, cv2.CV_32FC1)
+    return np.stack([u, v], axis=-1).astype(np.float64)
+
+
+def _crop_offset(a, b) -> np.ndarray:
+    """How far (in crop pixels) each crop pixel of `a` lands from the same scene point in `b`:
+    the camera-pixel difference of their tables through the inverse of b's local Jacobian,
+    over the crop pixels both see (one pixel in from the edges of what they see)."""
+    sa, sb = _sampled(a), _sampled(b)
+    both = cv2.erode((a.valid & b.valid).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    jac = np.stack([np.gradient(sb, axis=1), np.gradient(sb, axis=0)], axis=-1)[both]
+    return np.linalg.norm(np.linalg.solve(jac, (sa - sb)[both][..., None])[..., 0], axis=-1)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("depthai") is None, reason="needs the [oak] extra")
+@pytest.mark.parametrize("model, hfov", [("pinhole", 90.0), ("fisheye", 120.0)])
+def test_an_oak_factory_calibration_gives_the_checkerboard_crop(board_images, tmp_path, model,
+                                                                   hfov):
+    from proteus_edge.calib.camera import camera_from_oak
+    from proteus_edge.core.oak import import_depthai
+
+    dai = import_depthai("the test")
+    true = TRUE[model]
+    handler = _factory_calibration(dai, true)
+    camera_from_oak(handler, (W, H), mount_yaw_deg=90.0,
+                    device_id="14442C10D13EABCE00").save_yaml(tmp_path / "oak.yaml")
+    calibrate(board_images[model], BOARD, SQUARE, model=model,
+              mount_yaw_deg=90.0).camera.save_yaml(tmp_path / "board.yaml")
+    oak, board = load_calib(tmp_path / "oak.yaml")[0], load_calib(tmp_path / "board.yaml")[0]
+    assert (oak.model, oak.width, oak.height, oak.socket, oak.device_id) == \
+        (model, W, H, "CAM_A", "14442C10D13EABCE00")
+    np.testing.assert_allclose(oak.K, true.K, atol=1e-4)           # depthai stores float32
+    np.testing.assert_allclose(np.pad(oak.dist, (0, 14 - len(oak.dist))),   # k3 = 0: 4 terms
+                               np.pad(true.dist, (0, 14 - len(true.dist))), atol=1e-6)
+    spec = CropSpec(0.0, 0.0, hfov, 320, 240)
+    a, b = undistort_to_crop(oak, spec), undistort_to_crop(board, spec)
+    assert a.spec == b.spec and (a.valid != b.valid).mean() < 0.005
+    exact = undistort_to_crop(true, spec)          # the factory path is the true camera
+    assert np.array_equal(a.valid, exact.valid)
+    assert np.abs(_sampled(a) - _sampled(exact))[a.valid].max() <= 1 / 16
+    # the checkerboard's estimate differs by its principal-point gauge (about a camera pixel);
+    # in the crop the localizer sees, the two put every scene point within a pixel
+    offset = _crop_offset(a, b)
+    assert len(offset) > 0.3 * a.valid.size and offset.max() < 1.0
+    # a 16:9 output is the 4:3 image's centre band (ImgResizeMode.CROP): cy moves, f does not
+    wide = camera_from_oak(handler, (W, 360))
+    np.testing.assert_allclose(wide.K, true.K - [[0, 0, 0], [0, 0, 60], [0, 0, 0]], atol=1e-4)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("depthai") is None, reason="needs the [oak] extra")
+def test_oak_calibrations_proteus_edge_cannot_use_are_refused():
+    from proteus_edge.calib.camera import camera_from_oak
+    from proteus_edge.core.oak import import_depthai
+
+    dai = import_depthai("the test")
+    with pytest.raises(UserError, match="no intrinsics for CAM_A: calibrate it with a checker"):
+        camera_from_oak(dai.CalibrationHandler(), (W, H))
+    handler = _factory_calibration(dai, TRUE["pinhole"])
+    with pytest.raises(UserError, match="--socket CAM_Z: not a camera socket"):
+        camera_from_oak(handler, (W, H), socket="CAM_Z")
+    socket = dai.CameraBoardSocket.CAM_A
+    handler.setDistortionCoefficients(socket, [0.1] + [0.0] * 12 + [0.01])
+    with pytest.raises(UserError, match="tilted-sensor model"):
+        camera_from_oak(handler, (W, H))
+    handler.setDistortionCoefficients(socket, [0.1, 0.0, 0.0, 0.0, 0.0, 0.02] + [0.0] * 8)
+    assert camera_from_oak(handler, (W, H)).dist.tolist() == \
+        pytest.approx([0.1, 0, 0, 0, 0, 0.02, 0, 0])               # the shortest OpenCV length
+    handler.setCameraType(socket, dai.CameraModel.RadialDivision)
+    with pytest.raises(UserError, match="RadialDivision model"):
+        camera_from_oak(handler, (W, H))
+
+
+def test_cli_camera_from_oak_flags(tmp_path, capsys):
+    def fails(argv, message):
+        assert main(["calib", "camera", "--out", str(tmp_path / "c.yaml")] + argv) == 2
+        assert message in capsys.readouterr().err
+
+    fails([], "needs --images, --board, --square (checkerboard images), or --from-oak")
+    fails(["--from-oak", "--board", "9x6", "--model", "fisheye"],
+          "--from-oak reads the lens model and intrinsics from the device; drop --board, --model")
+    fails(["--images", str(tmp_path), "--board", "9x6", "--square", "0.04", "--size", "640x480"],
+          "--size goes with --from-oak")
+    fails(["--from-oak", "--size", "640y480"], "--size must be N or WxH")
+    assert not (tmp_path / "c.yaml").exists()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("depthai") is None, reason="needs the [oak] extra")
+def test_cli_camera_from_oak_writes_the_factory_calibration(tmp_path, capsys, monkeypatch):
+    """The device only hands over its CalibrationHandler; here a real one stands in for it."""
+    from proteus_edge.core import oak
+
+    dai = oak.import_depthai("the test")
+    handler = _factory_calibration(dai, TRUE["fisheye"])
+    asked = []
+    monkeypatch.setattr(oak, "read_calibration",
+                        lambda wanted: asked.append(wanted) or (handler, "14442C10D13EABCE00"))
+    out, report = tmp_path / "calib.yaml", tmp_path / "r.json"
+    assert main(["calib", "camera", "--from-oak", "--mount-yaw", "90", "--out", str(out),
+                 "--json", str(report)]) == 0
+    said = capsys.readouterr().out
+    assert "OAK 14442C10D13EABCE00 CAM_A factory calibration at 640x480: fisheye" in said
+    assert "--source oak:14442C10D13EABCE00)" in said
+    cam = CameraModel.load_yaml(out)
+    assert cam.mount_yaw_deg == 90.0 and cam.device_id == "14442C10D13EABCE00"
+    np.testing.assert_allclose(cam.K, TRUE["fisheye"].K, atol=1e-4)
+    assert json.loads(report.read_text())["camera"] == cam.to_dict()
+    assert main(["calib", "camera", "--from-oak", "14442C10D13EABCE00", "--size", "1280x960",
+                 "--out", str(out)]) == 0
+    assert "--source 'oak:14442C10D13EABCE00?width=1280&height=960')" in capsys.readouterr().out
+    np.testing.assert_allclose(CameraModel.load_yaml(out).K[0], [600.0, 0, 636.4], atol=1e-3)
+    assert asked == ["", "14442C10D13EABCE00"]

@@ -275,7 +275,13 @@ def test_the_device_clock_the_source_reads_is_the_host_monotonic_clock():
 
 
 # ------------------------------------------------------------------------- no device attached
-def test_oak_with_nothing_attached_refuses_in_one_line():
+@pytest.fixture
+def no_oak_attached():
+    if dai.Device.getAllConnectedDevices():
+        pytest.skip("an OAK is attached to this machine")
+
+
+def test_oak_with_nothing_attached_refuses_in_one_line(no_oak_attached):
     for spec in ("oak:", "oak:14442C10D13EABCE00?width=320&height=240"):
         t0 = time.monotonic()
         with pytest.raises(UserError) as err:
@@ -287,7 +293,7 @@ def test_oak_with_nothing_attached_refuses_in_one_line():
         assert "lsusb | grep 03e7" in text and "99-proteus-edge.rules" in text
 
 
-def test_the_cli_prints_that_refusal_alone(tmp_path):
+def test_the_cli_prints_that_refusal_alone(tmp_path, no_oak_attached):
     """depthai's own warnings (a container without USB, ...) are kept off the terminal."""
     out = subprocess.run([sys.executable, "-m", "proteus_edge", "calib", "camera", "--from-oak",
                           "--out", str(tmp_path / "calib.yaml")],

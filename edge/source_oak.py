@@ -23,46 +23,43 @@ import math
 import time
 from datetime import timedelta
 from typing import Iterator
-from urllib.parse import parse_qsl
 
 from proteus_edge.core.errors import UserError
 from proteus_edge.core.oak import DEFAULT_SIZE, find_device, first_line, import_depthai
-from proteus_edge.edge.sources import CameraLost, Frame, FrameSource
+from proteus_edge.edge.sources import CameraLost, Frame, FrameSource, split_options
 
 DEFAULT_FPS = 15.0             # above the runtime's rate (5 Hz), so the newest frame is fresh
 MAX_FPS = 60.0
 POLL = timedelta(milliseconds=100)   # one wait on the queue; silence is timed by the base class
 
 
+def _side(text: str) -> int:
+    if not (text.isascii() and text.isdigit()) or int(text) < 16 or int(text) % 2:
+        raise ValueError("width and height must be even numbers of pixels, at least 16")
+    return int(text)
+
+
+def _fps(text: str) -> float:
+    try:
+        fps = float(text)
+    except ValueError:
+        fps = math.nan
+    if not 0 < fps <= MAX_FPS:
+        raise ValueError(f"fps must be a number in (0, {MAX_FPS:g}]")
+    return fps
+
+
+OPTIONS = {"width": _side, "height": _side, "fps": _fps}
+
+
 def parse_spec(spec: str) -> tuple[str, tuple[int, int], float]:
     """'oak:[ID][?width=W&height=H&fps=F]' -> (ID or '', (W, H), F)."""
     body = spec[len("oak:"):] if spec.startswith("oak:") else ""
-    wanted, _, query = body.partition("?")
-    options = dict(parse_qsl(query, keep_blank_values=True))
-    unknown = sorted(set(options) - {"width", "height", "fps"})
-    if unknown:
-        raise UserError(f"--source {spec}: unknown option {unknown[0]!r} "
-                        "(oak: takes width, height and fps)")
+    wanted, options = split_options(spec, body, OPTIONS)
     if ("width" in options) != ("height" in options):
         raise UserError(f"--source {spec}: give width and height together")
-    size = DEFAULT_SIZE
-    if "width" in options:
-        try:
-            size = (int(options["width"]), int(options["height"]))
-        except ValueError:
-            size = (0, 0)
-        if min(size) < 16 or size[0] % 2 or size[1] % 2:
-            raise UserError(f"--source {spec}: width and height must be even numbers of "
-                            "pixels, at least 16")
-    fps = DEFAULT_FPS
-    if "fps" in options:
-        try:
-            fps = float(options["fps"])
-        except ValueError:
-            fps = math.nan
-        if not 0 < fps <= MAX_FPS:
-            raise UserError(f"--source {spec}: fps must be a number in (0, {MAX_FPS:g}]")
-    return wanted, size, fps
+    size = (options["width"], options["height"]) if "width" in options else DEFAULT_SIZE
+    return wanted, size, options.get("fps", DEFAULT_FPS)
 
 
 def _ns(stamp: timedelta) -> int:

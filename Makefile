@@ -9,7 +9,7 @@ PYTEST_ARGS ?=
 # adds gigabytes to what a clean install writes (a CI run once failed on a full disk).
 PIP_FLAGS ?= --no-cache-dir
 
-.PHONY: venv sysdeps test test-py test-c fuzz demo bench clean
+.PHONY: venv sysdeps test test-py test-c test-arm64 fuzz demo bench clean
 
 venv: $(STAMP)
 
@@ -44,6 +44,23 @@ test-c: sysdeps
 	cmake -S firmware_bridge/c -B build/firmware_bridge -G Ninja -DCMAKE_BUILD_TYPE=Debug >/dev/null
 	cmake --build build/firmware_bridge
 	ctest --test-dir build/firmware_bridge --output-on-failure
+
+# The bundle under an aarch64 Python, numpy, ONNX Runtime and OpenCV (PyPI's wheels) through
+# qemu user-mode emulation, in an arm64 root from Debian's packages cached in .cache/arm64-root:
+# the selftest and its parity with x86 (tools/arm64_parity.py), report in build/arm64/.
+# Not part of `make test`: needs root and, the first time, Debian's mirror and PyPI.
+# ARM64_BUNDLE=DIR [ARM64_KEY=PUB] checks that bundle too (into build/arm64/bundle).
+test-arm64: venv
+	@command -v qemu-aarch64-static >/dev/null 2>&1 && command -v mmdebstrap >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then echo "installing: qemu-user-static mmdebstrap"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	      qemu-user-static mmdebstrap >/dev/null; \
+	  else echo "missing: qemu-user-static mmdebstrap (run: sudo apt-get install" \
+	    "qemu-user-static mmdebstrap)"; exit 1; fi; }
+	$(BIN)/python tools/arm64_parity.py setup
+	PROTEUS_ARM64=build/arm64 $(BIN)/python -m pytest -q -m slow tests/deploy/test_parity.py
+	@if [ -n "$(ARM64_BUNDLE)" ]; then $(BIN)/python tools/arm64_parity.py run "$(ARM64_BUNDLE)" \
+	  build/arm64/bundle $(if $(ARM64_KEY),--key "$(ARM64_KEY)"); fi
 
 # libFuzzer on the C parser for FUZZ_SECONDS (installs clang if missing); JSON report in
 # build/firmware_bridge_fuzz/fuzz-report.json.

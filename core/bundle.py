@@ -144,6 +144,21 @@ MANIFEST_SCHEMA = {
         "confidence": _OPTIONAL_OBJECT,
         "quantization": _OPTIONAL_OBJECT,
         "parity": _OBJECT,
+        # the bundle run on other machines against the one that exported it (deploy/parity.py),
+        # added by `proteus-edge bundle add-parity`; bundles without it load as before
+        "platform_parity": {
+            "type": "array",
+            "items": {"type": "object",
+                      "required": ["machine", "passed", "descriptor_cos_min", "top1_agree",
+                                   "top1_total", "position_diff_m_max", "reference_machine"],
+                      "properties": {"machine": {"type": "string"},
+                                     "label": {"type": ["string", "null"]},
+                                     "passed": {"type": "boolean"},
+                                     "descriptor_cos_min": _NUM,
+                                     "top1_agree": {"type": "integer", "minimum": 0},
+                                     "top1_total": {"type": "integer", "minimum": 0},
+                                     "position_diff_m_max": {"type": "number", "minimum": 0},
+                                     "reference_machine": {"type": "string"}}}},
         "models": _OBJECT,
         "producer": _OBJECT,
     },
@@ -623,6 +638,47 @@ def write_manifest(bundle: Path, fields: dict) -> Path:
     path.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     (bundle / SIGNATURE).unlink(missing_ok=True)  # any old signature no longer applies
     return path
+
+
+def add_platform_parity(bundle: Path, comparisons: list[dict], key: Path | None = None) -> list:
+    """Record parity comparisons (deploy/parity.py's `compare`, from `selftest --parity`) in
+    the manifest's `platform_parity`, one entry per machine and label (a newer one replaces
+    it), and sign the new manifest with `key`. The comparisons must be of this bundle's model
+    files. A signed bundle needs `key`: its old signature no longer applies."""
+    bundle = Path(bundle)
+    if not bundle.is_dir():
+        raise UserError(f"{bundle} is not a bundle directory (add the parity before packing "
+                        f"the .tar)")
+    b = load_bundle(bundle)
+    if b.signed and key is None:
+        raise UserError(f"{bundle} is signed and adding the parity changes its manifest: pass "
+                        f"--sign KEY to sign it again")
+    files = b.manifest["files"]
+    entries = list(b.manifest.get("platform_parity") or [])
+    for c in comparisons:
+        differ = sorted(n for n, sha in c["files"].items()
+                        if files.get(n, {}).get("sha256") != sha)
+        if differ:
+            raise UserError(f"the parity report is of another bundle ({', '.join(differ)} "
+                            f"differ from {bundle})")
+        here, ref = c["platform"], c["reference_platform"]
+        entry = {"machine": here["machine"], "label": here.get("label"), "cpu": here.get("cpu"),
+                 "onnxruntime": here.get("onnxruntime"), "numpy": here.get("numpy"),
+                 "opencv": here.get("opencv"), "passed": bool(c["passed"]),
+                 "descriptor_cos_min": c["descriptor_cos_min"], "descriptors": c["descriptors"],
+                 "top1_agree": c["top1_agree"], "top1_total": c["top1_total"],
+                 "position_diff_m_max": c["position_diff_m_max"],
+                 "reference_machine": ref["machine"], "reference_label": ref.get("label"),
+                 "added": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        entries = [e for e in entries
+                   if (e["machine"], e.get("label")) != (entry["machine"], entry["label"])]
+        entries.append(entry)
+    fields = {k: v for k, v in b.manifest.items() if k not in ("files", "format_version")}
+    fields["platform_parity"] = entries
+    write_manifest(bundle, fields)
+    if key is not None:
+        sign_bundle(bundle, key)
+    return entries
 
 
 def load_public_key(path: Path) -> Ed25519PublicKey:

@@ -359,21 +359,27 @@ class Localizer:
         self._stage2_extra = dict(zip(self._stage2_outputs[1:], outs[1:]))
         return outs[0]
 
-    def localize(self, frame) -> Estimate:
-        cfg = self.config
-        t0 = time.perf_counter()
+    def stage1_input(self, frame) -> tuple[np.ndarray, float]:
+        """The frame's stage-1 batch [V,3,H,W] (the query crop, then a panorama's further
+        views; a reused buffer) and its azimuth."""
         crop, azimuth = self.make_query(frame)
         views = [crop]
-        if frame.kind == "pano" and self.places is not None and not cfg.single_view:
+        if frame.kind == "pano" and self.places is not None and not self.config.single_view:
             views += self._pano_views(frame.image)
         for n, view in enumerate(views):
             cv2.cvtColor(view, cv2.COLOR_BGR2RGB, dst=self._rgb)
             np.multiply(self._rgb, np.float32(1.0 / 255.0), out=self._hwc)
             self._input[n] = self._hwc.transpose(2, 0, 1)
+        return self._input[:len(views)], azimuth
+
+    def localize(self, frame) -> Estimate:
+        cfg = self.config
+        t0 = time.perf_counter()
+        batch, azimuth = self.stage1_input(frame)
+        views = range(len(batch))
         t1 = time.perf_counter()
 
-        desc, feat = self.stage1.run(list(STAGE1_OUTPUTS),
-                                     {STAGE1_INPUT: self._input[:len(views)]})
+        desc, feat = self.stage1.run(list(STAGE1_OUTPUTS), {STAGE1_INPUT: batch})
         t2 = time.perf_counter()
 
         if len(views) > 1:      # a place: every view of the panorama

@@ -1,4 +1,4 @@
-"""`proteus-edge keygen` and `proteus-edge bundle verify|info` (the export command joins here)."""
+"""`proteus-edge keygen` and `proteus-edge bundle verify|info|add-parity` (export joins here)."""
 from __future__ import annotations
 
 import argparse
@@ -6,6 +6,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from proteus_edge.core.errors import UserError
 from proteus_edge.core.report import write_json
 
 
@@ -69,6 +70,15 @@ def register(sub) -> None:
     i.add_argument("bundle", type=Path, help="bundle directory or .tar")
     i.add_argument("--json", help="write the manifest summary as JSON to PATH")
     i.set_defaults(func=run_info)
+    a = bsub.add_parser("add-parity", help="record in the manifest how the bundle ran on another "
+                        "machine (selftest --parity reports), signed again")
+    a.add_argument("bundle", type=Path, help="bundle directory")
+    a.add_argument("reports", type=Path, nargs="+", metavar="REPORT",
+                   help="`proteus-edge selftest --parity … --json REPORT` reports")
+    a.add_argument("--sign", type=Path, metavar="KEY",
+                   help="ed25519 private key to sign the new manifest with (needed when the "
+                        "bundle is signed)")
+    a.set_defaults(func=run_add_parity)
 
 
 def run_export(args) -> int:
@@ -131,9 +141,41 @@ def run_info(args) -> int:
         "precision": m.get("precision"), "crop": m["crop"], "coord_norm": m["coord_norm"],
         "decks": [d["name"] for d in m["decks"]], "latency_budget_ms": m.get("latency_budget_ms"),
         "producer": m.get("producer"), "signed": bundle.signed,
+        "platform_parity": [f"{e['machine']} ({e.get('label') or e.get('cpu')}): "
+                            f"{'passed' if e['passed'] else 'FAILED'}"
+                            for e in m.get("platform_parity") or []] or None,
         "files": {k: v["size"] for k, v in sorted(m["files"].items())},
     }
     for key, value in summary.items():
         print(f"{key:18s} {value}", file=sys.stdout)
     write_json(args.json, summary)
+    return 0
+
+
+def run_add_parity(args) -> int:
+    import json
+
+    from proteus_edge.core.bundle import add_platform_parity, load_bundle
+
+    comparisons = []
+    for path in args.reports:
+        try:
+            doc = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise UserError(f"report {path} does not exist") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise UserError(f"report {path} is not readable JSON ({exc})") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("parity"), dict):
+            raise UserError(f"{path} holds no parity comparison (write it with `proteus-edge "
+                            f"selftest --bundle B --parity RECORD --json {path}`)")
+        comparisons.append(doc["parity"])
+    entries = add_platform_parity(args.bundle, comparisons, args.sign)
+    for e in entries:
+        print(f"{e['machine']} ({e['label'] or e['cpu'] or 'unlabelled'}) vs "
+              f"{e['reference_machine']}: {'passed' if e['passed'] else 'FAILED'}, cosine min "
+              f"{e['descriptor_cos_min']:.6f}, top-1 {e['top1_agree']}/{e['top1_total']}, "
+              f"position diff max {e['position_diff_m_max'] * 1000:.2f} mm")
+    bundle = load_bundle(args.bundle)
+    print(f"{args.bundle}: manifest rewritten, release {bundle.id}, "
+          f"{'signed' if bundle.signed else 'unsigned'}")
     return 0

@@ -1,0 +1,171 @@
+"""Platform parity: does a bundle compute on this machine what it computes on another?
+
+ONNX Runtime's int8 kernels differ between CPUs (x86 VNNI or not, ARM64 with or without the
+dot-product instructions), and so may numpy's and OpenCV's builds. A parity *record* is what one
+machine computes from a bundle's recorded frames: the stage-1 descriptor of every query view of
+the selftest frames, the descriptors of the map crops cut from those panoramas at every map yaw
+(their top-1 map row), and the localizer's result per frame (top-1 reference, stage-2
+position). `compare` scores a record against one made elsewhere:
+
+    descriptor cosine >= 0.999 (every selftest view and map crop), the same top-1 references,
+    positions within 1 cm.
+
+`proteus-edge selftest --parity-record FILE` writes a record (on the machine export validated
+the bundle on); `selftest --parity FILE` computes this machine's and compares, the comparison
+going into the selftest report, which `proteus-edge bundle add-parity` records in the manifest.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from proteus_edge.calib.equirect import CropSpec
+from proteus_edge.core.bundle import sha256_file
+from proteus_edge.core.bundle import STAGE1_INPUT, STAGE1_OUTPUTS
+from proteus_edge.core.errors import UserError
+
+RECORD_FORMAT = "proteus-edge-parity/1"
+MIN_COSINE = 0.999
+MAX_POSITION_DIFF_M = 0.01
+# what must be the same bytes on both machines for the comparison to mean anything
+MODEL_FILES = ("stage1.onnx", "stage2.onnx", "map.npz")
+
+
+def _cpu() -> str | None:
+    """The CPU's name as /proc/cpuinfo gives it (x86 "model name", ARM "Model"/"Hardware")."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    for key in ("model name", "Model", "Hardware"):
+        for line in text.splitlines():
+            if line.split(":")[0].strip() == key:
+                return line.split(":", 1)[1].strip()
+    return None
+
+
+def platform_info(label: str | None = None) -> dict:
+    return {"machine": platform.machine(), "system": platform.system(),
+            "python": platform.python_version(), "cpu": _cpu(), "label": label,
+            "numpy": np.__version__, "onnxruntime": ort.__version__, "opencv": cv2.__version__}
+
+
+def _vec(a: np.ndarray) -> list[float]:
+    return [round(float(v), 7) for v in np.asarray(a, np.float64).ravel()]
+
+
+def record(localizer, frames, metas, label: str | None = None) -> dict:
+    """This machine's parity record of `localizer`'s bundle on its selftest `frames` (Frames,
+    with the manifest's `metas`): localized from a reset track, as the selftest's first round."""
+    bundle = localizer.bundle
+    t0 = time.monotonic()
+    localizer.reset()
+    out = []
+    map_crops = []
+    yaws = sorted({int(y) for y in np.unique(localizer.yaw)})
+    spec0 = localizer.spec0
+    buf = np.empty((spec0.height, spec0.width, 3), np.uint8)
+    for frame, meta in zip(frames, metas):
+        batch, _ = localizer.stage1_input(frame)
+        desc, _ = localizer.stage1.run(list(STAGE1_OUTPUTS), {STAGE1_INPUT: batch})
+        est = localizer.localize(frame)
+        out.append({"image": meta["image"], "descriptors": [_vec(d) for d in desc],
+                    "reference_index": est.reference_index, "reference_id": est.reference_id,
+                    "x": est.x, "y": est.y, "status": est.status, "stage2_ran": est.stage2_ran})
+        if frame.kind != "pano":
+            continue
+        # the map's crops of this panorama, cut as the map's geometry has them
+        for yaw in yaws:
+            spec = CropSpec(float(yaw), spec0.pitch_deg, spec0.hfov_deg, spec0.width,
+                            spec0.height)
+            localizer._cut_pano(frame.image, spec, buf)
+            x = cv2.cvtColor(buf, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+            d, _ = localizer.stage1.run(list(STAGE1_OUTPUTS),
+                                        {STAGE1_INPUT: x.transpose(2, 0, 1)[None]})
+            q = d[0] / max(float(np.linalg.norm(d[0])), 1e-12)
+            map_crops.append({"image": meta["image"], "yaw": yaw, "descriptor": _vec(d[0]),
+                              "top1": int(np.argmax(localizer.descriptors @ q))})
+    files = {name: sha256_file(bundle.file(name)) for name in MODEL_FILES}
+    files.update({m["image"]: sha256_file(bundle.file(m["image"])) for m in metas})
+    return {"format": RECORD_FORMAT, "release": bundle.release, "bundle_id": bundle.id,
+            "files": files, "platform": platform_info(label), "selftest": out,
+            "map_crops": map_crops, "wall_s": round(time.monotonic() - t0, 3)}
+
+
+def read_record(path: Path) -> dict:
+    """A record from `--parity-record` (or the report of a `selftest --json` that wrote one)."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"parity record {path} does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"parity record {path} is not readable JSON ({exc})") from None
+    if isinstance(doc, dict) and isinstance(doc.get("parity_record"), dict):
+        doc = doc["parity_record"]
+    if not isinstance(doc, dict) or doc.get("format") != RECORD_FORMAT:
+        raise UserError(f"{path} is not a parity record (format {RECORD_FORMAT}; write one "
+                        f"with `proteus-edge selftest --bundle B --parity-record FILE`)")
+    return doc
+
+
+def _cosines(a: list, b: list) -> np.ndarray:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    na = np.maximum(np.linalg.norm(a, axis=-1), 1e-12)
+    nb = np.maximum(np.linalg.norm(b, axis=-1), 1e-12)
+    return (a * b).sum(-1) / (na * nb)
+
+
+def compare(reference: dict, current: dict) -> dict:
+    """`current` (this machine's record) scored against `reference`; "passed" when every
+    descriptor cosine is >= MIN_COSINE, every top-1 agrees and every position is within
+    MAX_POSITION_DIFF_M."""
+    ref_files, cur_files = reference.get("files", {}), current["files"]
+    differ = sorted(k for k in cur_files if ref_files.get(k) != cur_files[k])
+    if differ:
+        raise UserError(f"the parity record is of another bundle ({', '.join(differ)} differ; "
+                        f"the record's release {reference.get('bundle_id')}, this one "
+                        f"{current['bundle_id']}): record it from the same bundle")
+    rs, cs = reference["selftest"], current["selftest"]
+    rm, cm = reference["map_crops"], current["map_crops"]
+    if [f["image"] for f in rs] != [f["image"] for f in cs] or \
+            [(c["image"], c["yaw"]) for c in rm] != [(c["image"], c["yaw"]) for c in cm]:
+        raise UserError("the parity records list different frames or map crops")
+    view_cos = np.concatenate([_cosines(r["descriptors"], c["descriptors"])
+                               for r, c in zip(rs, cs)])
+    crop_cos = _cosines([c["descriptor"] for c in rm], [c["descriptor"] for c in cm]) \
+        if rm else np.ones(0)
+    top1 = [r["reference_index"] == c["reference_index"] for r, c in zip(rs, cs)] + \
+           [r["top1"] == c["top1"] for r, c in zip(rm, cm)]
+    pos = [float(np.hypot(r["x"] - c["x"], r["y"] - c["y"])) for r, c in zip(rs, cs)]
+    stage2 = [p for p, r, c in zip(pos, rs, cs) if r["stage2_ran"] and c["stage2_ran"]]
+    cos_min = float(np.concatenate([view_cos, crop_cos]).min())
+    problems = []
+    if not cos_min >= MIN_COSINE:
+        problems.append(f"descriptor cosine {cos_min:.6f} below {MIN_COSINE}")
+    if not all(top1):
+        problems.append(f"top-1 reference differs on {top1.count(False)} of {len(top1)}")
+    if not max(pos) <= MAX_POSITION_DIFF_M:
+        problems.append(f"position differs by {max(pos) * 100:.2f} cm (at most "
+                        f"{MAX_POSITION_DIFF_M * 100:.0f} cm)")
+    if [r["stage2_ran"] for r in rs] != [c["stage2_ran"] for c in cs]:
+        problems.append("stage 2 ran on different frames")
+    return {"passed": not problems, "problems": problems,
+            "release": current["release"], "bundle_id": current["bundle_id"],
+            "files": {k: current["files"][k] for k in MODEL_FILES},
+            "descriptor_cos_min": cos_min, "selftest_cos_min": float(view_cos.min()),
+            "map_crop_cos_min": float(crop_cos.min()) if len(crop_cos) else None,
+            "descriptors": int(len(view_cos) + len(crop_cos)),
+            "top1_agree": int(sum(top1)), "top1_total": len(top1),
+            "position_diff_m_max": max(pos),
+            "stage2_position_diff_m_max": max(stage2) if stage2 else None,
+            "thresholds": {"descriptor_cos_min": MIN_COSINE,
+                           "position_diff_m_max": MAX_POSITION_DIFF_M},
+            "reference_platform": reference["platform"], "platform": current["platform"],
+            "wall_s": current["wall_s"]}

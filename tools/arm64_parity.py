@@ -26,6 +26,7 @@ import importlib.util
 import json
 import os
 import platform
+import resource
 import shutil
 import subprocess
 import sys
@@ -134,7 +135,7 @@ def run(bundle: Path, out: Path, key: Path | None, cpus: list[str], root: Path =
     for cpu in cpus:
         label = f"{qemu_version()}, -cpu {cpu}, on {host_cpu()}"
         report = f"aarch64-{cpu}.json"
-        t = time.monotonic()
+        t, cpu0 = time.monotonic(), resource.getrusage(resource.RUSAGE_CHILDREN)
         proc = subprocess.run(
             [shutil.which("chroot", path=os.environ.get("PATH", "") + ":/usr/sbin:/sbin") or
              "chroot", root, "/usr/bin/qemu-aarch64-static", "-cpu", cpu, "/usr/bin/python3",
@@ -144,6 +145,8 @@ def run(bundle: Path, out: Path, key: Path | None, cpus: list[str], root: Path =
              "--parity-label", label, "--json", f"/work/{report}"],
             env=env, capture_output=True, text=True)
         wall = time.monotonic() - t
+        cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu_s = cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime
         print(proc.stdout, end="")
         # ONNX Runtime's cpuinfo cannot read /proc or /sys in the bare root and says so;
         # its kernels are chosen from the CPU's hwcaps, which qemu sets for -cpu
@@ -158,6 +161,7 @@ def run(bundle: Path, out: Path, key: Path | None, cpus: list[str], root: Path =
         st = json.loads(got.read_text())
         runs.append({"cpu": cpu, "exit": proc.returncode, "healthy": st["healthy"],
                      "problems": st["problems"], "wall_s": round(wall, 1),
+                     "cpu_s": round(cpu_s, 1),
                      "latency_p50_ms": st["latency_p50_ms"], **(st["parity"] or {})})
     summary = {"bundle": str(bundle), "host_cpu": host_cpu(), "qemu": qemu_version(),
                "passed": all(r["exit"] == 0 and r.get("passed") for r in runs), "runs": runs}
@@ -184,7 +188,8 @@ def main() -> int:
                   args.key.resolve() if args.key else None,
                   args.cpu or ["cortex-a72", "cortex-a76"])
     for r in summary["runs"]:
-        print(f"aarch64 ({r['cpu']}): {'OK' if r['exit'] == 0 else 'FAILED'} in {r['wall_s']} s")
+        print(f"aarch64 ({r['cpu']}): {'OK' if r['exit'] == 0 else 'FAILED'} in {r['wall_s']} s "
+              f"({r['cpu_s']} s of CPU)")
     return 0 if summary["passed"] else 1
 
 

@@ -111,13 +111,39 @@ def test_add_parity_records_it_in_the_signed_manifest(recorded, tmp_path, fleet_
 ARM64_OUT = os.environ.get("PROTEUS_ARM64")
 
 
+def int8_bundle(out: Path, key: Path) -> Path:
+    """The panorama test bundle with its stage 1 quantized to int8 as export does (static
+    QDQ, 7-bit per-channel weights: ONNX Runtime's integer kernels, the code that differs
+    between CPUs), calibrated on the map's crops; the map stays the fp32 one."""
+    import cv2
+    import numpy as np
+
+    from edge_testkit import crop_for_map, pano_image
+    from proteus_edge.core.bundle import sign_bundle, write_manifest
+    from proteus_edge.export.quantize import QuantSettings, quantize_model
+
+    real_bundle(out, budget_ms=1000.0, kind="pano")
+    crops = np.stack([cv2.cvtColor(crop_for_map(pano_image(i), yaw), cv2.COLOR_BGR2RGB)
+                      for i in range(8) for yaw in range(0, 360, 60)])
+    fp32 = out.parent / "stage1.fp32.onnx"
+    (out / "stage1.onnx").rename(fp32)
+    quantize_model(fp32, out / "stage1.onnx",
+                   crops.transpose(0, 3, 1, 2).astype(np.float32) / 255.0, QuantSettings())
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest.pop("files")
+    write_manifest(out, {**manifest, "precision": "int8"})
+    sign_bundle(out, key)
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not ARM64_OUT, reason="make test-arm64 runs it (qemu, an arm64 root)")
 def test_the_bundle_computes_the_same_under_aarch64(tmp_path, fleet_key):
     """The selftest and the parity under aarch64 Python, numpy, ONNX Runtime and OpenCV
     wheels (qemu-aarch64-static; tools/arm64_parity.py), on a CPU without and one with the
-    dot-product instructions; the report goes to $PROTEUS_ARM64/parity.json."""
-    bundle = real_bundle(tmp_path / "b", budget_ms=1000.0, kind="pano", key=fleet_key[0])
+    dot-product instructions, with an int8 stage 1; the report goes to
+    $PROTEUS_ARM64/parity.json."""
+    bundle = int8_bundle(tmp_path / "b", fleet_key[0])
     out = Path(ARM64_OUT).resolve()
     proc = subprocess.run([sys.executable, str(REPO / "tools/arm64_parity.py"), "run",
                            str(bundle), str(out), "--key", str(fleet_key[1])],

@@ -99,7 +99,7 @@ def record(localizer, frames, metas, label: str | None = None) -> dict:
 
 
 def read_record(path: Path) -> dict:
-    """A record from `--parity-record` (or the report of a `selftest --json` that wrote one)."""
+    """A record written by `selftest --parity-record`."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -107,8 +107,6 @@ def read_record(path: Path) -> dict:
         raise UserError(f"parity record {path} does not exist") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"parity record {path} is not readable JSON ({exc})") from None
-    if isinstance(doc, dict) and isinstance(doc.get("parity_record"), dict):
-        doc = doc["parity_record"]
     if not isinstance(doc, dict) or doc.get("format") != RECORD_FORMAT:
         raise UserError(f"{path} is not a parity record (format {RECORD_FORMAT}; write one "
                         f"with `proteus-edge selftest --bundle B --parity-record FILE`)")
@@ -120,6 +118,14 @@ def _cosines(a: list, b: list) -> np.ndarray:
     na = np.maximum(np.linalg.norm(a, axis=-1), 1e-12)
     nb = np.maximum(np.linalg.norm(b, axis=-1), 1e-12)
     return (a * b).sum(-1) / (na * nb)
+
+
+def _distance(r: dict, c: dict) -> float:
+    """Metres between two records' positions of one frame; 0 where both are lost (no
+    position), NaN where only one is."""
+    if not (np.isfinite(r["x"]) or np.isfinite(c["x"])):
+        return 0.0
+    return float(np.hypot(r["x"] - c["x"], r["y"] - c["y"]))
 
 
 def compare(reference: dict, current: dict) -> dict:
@@ -143,16 +149,17 @@ def compare(reference: dict, current: dict) -> dict:
         if rm else np.ones(0)
     top1 = [r["reference_index"] == c["reference_index"] for r, c in zip(rs, cs)] + \
            [r["top1"] == c["top1"] for r, c in zip(rm, cm)]
-    pos = [float(np.hypot(r["x"] - c["x"], r["y"] - c["y"])) for r, c in zip(rs, cs)]
+    pos = [_distance(r, c) for r, c in zip(rs, cs)]
     stage2 = [p for p, r, c in zip(pos, rs, cs) if r["stage2_ran"] and c["stage2_ran"]]
-    cos_min = float(np.concatenate([view_cos, crop_cos]).min())
+    cos_min = float(np.concatenate([view_cos, crop_cos]).min())      # NaN stays NaN
+    pos_max = float(np.max(pos))
     problems = []
     if not cos_min >= MIN_COSINE:
         problems.append(f"descriptor cosine {cos_min:.6f} below {MIN_COSINE}")
     if not all(top1):
         problems.append(f"top-1 reference differs on {top1.count(False)} of {len(top1)}")
-    if not max(pos) <= MAX_POSITION_DIFF_M:
-        problems.append(f"position differs by {max(pos) * 100:.2f} cm (at most "
+    if not pos_max <= MAX_POSITION_DIFF_M:
+        problems.append(f"position differs by {pos_max * 100:.2f} cm (at most "
                         f"{MAX_POSITION_DIFF_M * 100:.0f} cm)")
     if [r["stage2_ran"] for r in rs] != [c["stage2_ran"] for c in cs]:
         problems.append("stage 2 ran on different frames")
@@ -163,8 +170,8 @@ def compare(reference: dict, current: dict) -> dict:
             "map_crop_cos_min": float(crop_cos.min()) if len(crop_cos) else None,
             "descriptors": int(len(view_cos) + len(crop_cos)),
             "top1_agree": int(sum(top1)), "top1_total": len(top1),
-            "position_diff_m_max": max(pos),
-            "stage2_position_diff_m_max": max(stage2) if stage2 else None,
+            "position_diff_m_max": pos_max,
+            "stage2_position_diff_m_max": float(np.max(stage2)) if stage2 else None,
             "thresholds": {"descriptor_cos_min": MIN_COSINE,
                            "position_diff_m_max": MAX_POSITION_DIFF_M},
             "reference_platform": reference["platform"], "platform": current["platform"],

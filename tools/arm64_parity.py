@@ -30,6 +30,7 @@ import resource
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from importlib import metadata
 from pathlib import Path
@@ -94,10 +95,13 @@ def install_checkout(root: Path) -> None:
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     # the venv's setuptools when it has one (no download), else pip's isolated build
     isolation = ["--no-build-isolation"] if importlib.util.find_spec("setuptools") else []
-    sh(sys.executable, "-m", "pip", "install", "--quiet", "--no-cache-dir", "--no-deps",
-       *isolation, "--target", target, REPO, env=env, stdout=subprocess.DEVNULL)
-    # pip's build leaves build/ in the checkout; keep the worktree as it was
-    shutil.rmtree(REPO / "build" / "lib", ignore_errors=True)
+    with tempfile.TemporaryDirectory(prefix="proteus-arm64-") as tmp:
+        # built from a copy: pip's in-tree build would leave build/ and egg-info here
+        src = Path(tmp) / "src"
+        shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(
+            ".git", ".venv", ".cache", "build", "demo-out", "*.egg-info", "__pycache__"))
+        sh(sys.executable, "-m", "pip", "install", "--quiet", "--no-cache-dir", "--no-deps",
+           *isolation, "--target", target, src, env=env, stdout=subprocess.DEVNULL)
 
 
 def qemu_version() -> str:

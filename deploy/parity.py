@@ -175,4 +175,4 @@ def compare(reference: dict, current: dict) -> dict:
             "thresholds": {"descriptor_cos_min": MIN_COSINE,
                            "position_diff_m_max": MAX_POSITION_DIFF_M},
             "reference_platform": reference["platform"], "platform": current["platform"],
-            "wall_s": current["wall_s"]}
+            "record_s": current["wall_s"]}

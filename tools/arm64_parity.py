@@ -15,7 +15,8 @@ installs this checkout into the root (--no-deps: no torch), and runs `proteus-ed
 --parity` on a copy of the bundle inside the root, chrooted, through qemu-aarch64-static
 (user-mode emulation, Debian's qemu-user-static) once per --cpu: the selftest's health check
 (its latency under emulation is reported, not judged) and the comparison. OUT gets x86.json,
-aarch64-CPU.json (each selftest report with its parity) and parity.json (the summary). Needs
+aarch64-CPU.json (each selftest report with its parity), aarch64-CPU.record.json (that
+machine's record) and parity.json (the summary). Needs
 root (chroot); no binfmt_misc registration is needed: the static qemu runs the interpreter.
 """
 from __future__ import annotations
@@ -146,7 +147,8 @@ def run(bundle: Path, out: Path, key: Path | None, cpus: list[str], root: Path =
              "-m", "proteus_edge.cli", "selftest", "--bundle", "/work/bundle",
              *(["--key", "/work/key.pub"] if key else ["--allow-unsigned"]),
              "--repeat", "1", "--ignore-latency", "--parity", "/work/x86.json",
-             "--parity-label", label, "--json", f"/work/{report}"],
+             "--parity-label", label, "--json", f"/work/{report}",
+             "--parity-record", f"/work/{report[:-5]}.record.json"],
             env=env, capture_output=True, text=True)
         wall = time.monotonic() - t
         cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -162,11 +164,12 @@ def run(bundle: Path, out: Path, key: Path | None, cpus: list[str], root: Path =
         if not got.is_file():
             fail(f"the aarch64 selftest ({cpu}) wrote no report (exit {proc.returncode})")
         shutil.copy2(got, out / report)
+        shutil.copy2(work / f"{report[:-5]}.record.json", out)
         st = json.loads(got.read_text())
-        runs.append({"cpu": cpu, "exit": proc.returncode, "healthy": st["healthy"],
-                     "problems": st["problems"], "wall_s": round(wall, 1),
-                     "cpu_s": round(cpu_s, 1),
-                     "latency_p50_ms": st["latency_p50_ms"], **(st["parity"] or {})})
+        runs.append({**(st["parity"] or {}), "cpu": cpu, "exit": proc.returncode,
+                     "healthy": st["healthy"], "problems": st["problems"],
+                     "wall_s": round(wall, 1), "cpu_s": round(cpu_s, 1),
+                     "latency_p50_ms": st["latency_p50_ms"]})
     summary = {"bundle": str(bundle), "host_cpu": host_cpu(), "qemu": qemu_version(),
                "passed": all(r["exit"] == 0 and r.get("passed") for r in runs), "runs": runs}
     (out / "parity.json").write_text(json.dumps(summary, indent=2) + "\n")

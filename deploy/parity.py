@@ -5,7 +5,8 @@ dot-product instructions), and so may numpy's and OpenCV's builds. A parity *rec
 machine computes from a bundle's recorded frames: the stage-1 descriptor of every query view of
 the selftest frames, the descriptors of the map crops cut from those panoramas at every map yaw
 (their top-1 map row), and the localizer's result per frame (top-1 reference, stage-2
-position). `compare` scores a record against one made elsewhere:
+position), with the sha256 of each stage-1 input (whether decoding and cropping gave the same
+bytes). `compare` scores a record against one made elsewhere:
 
     descriptor cosine >= 0.999 (every selftest view and map crop), the same top-1 references,
     positions within 1 cm.
@@ -16,6 +17,7 @@ going into the selftest report, which `proteus-edge bundle add-parity` records i
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import platform
 import time
@@ -26,8 +28,7 @@ import numpy as np
 import onnxruntime as ort
 
 from proteus_edge.calib.equirect import CropSpec
-from proteus_edge.core.bundle import sha256_file
-from proteus_edge.core.bundle import STAGE1_INPUT, STAGE1_OUTPUTS
+from proteus_edge.core.bundle import STAGE1_INPUT, STAGE1_OUTPUTS, sha256_file
 from proteus_edge.core.errors import UserError
 
 RECORD_FORMAT = "proteus-edge-parity/1"
@@ -76,6 +77,7 @@ def record(localizer, frames, metas, label: str | None = None) -> dict:
         desc, _ = localizer.stage1.run(list(STAGE1_OUTPUTS), {STAGE1_INPUT: batch})
         est = localizer.localize(frame)
         out.append({"image": meta["image"], "descriptors": [_vec(d) for d in desc],
+                    "input_sha256": hashlib.sha256(batch.tobytes()).hexdigest(),
                     "reference_index": est.reference_index, "reference_id": est.reference_id,
                     "x": est.x, "y": est.y, "status": est.status, "stage2_ran": est.stage2_ran})
         if frame.kind != "pano":
@@ -90,6 +92,7 @@ def record(localizer, frames, metas, label: str | None = None) -> dict:
                                         {STAGE1_INPUT: x.transpose(2, 0, 1)[None]})
             q = d[0] / max(float(np.linalg.norm(d[0])), 1e-12)
             map_crops.append({"image": meta["image"], "yaw": yaw, "descriptor": _vec(d[0]),
+                              "input_sha256": hashlib.sha256(x.tobytes()).hexdigest(),
                               "top1": int(np.argmax(localizer.descriptors @ q))})
     files = {name: sha256_file(bundle.file(name)) for name in MODEL_FILES}
     files.update({m["image"]: sha256_file(bundle.file(m["image"])) for m in metas})
@@ -149,6 +152,9 @@ def compare(reference: dict, current: dict) -> dict:
         if rm else np.ones(0)
     top1 = [r["reference_index"] == c["reference_index"] for r, c in zip(rs, cs)] + \
            [r["top1"] == c["top1"] for r, c in zip(rm, cm)]
+    # informational: whether JPEG decoding and the crops gave the same bytes (then any
+    # difference is the models' arithmetic)
+    same_input = [r.get("input_sha256") == c.get("input_sha256") for r, c in zip(rs + rm, cs + cm)]
     pos = [_distance(r, c) for r, c in zip(rs, cs)]
     stage2 = [p for p, r, c in zip(pos, rs, cs) if r["stage2_ran"] and c["stage2_ran"]]
     cos_min = float(np.concatenate([view_cos, crop_cos]).min())      # NaN stays NaN
@@ -170,6 +176,7 @@ def compare(reference: dict, current: dict) -> dict:
             "map_crop_cos_min": float(crop_cos.min()) if len(crop_cos) else None,
             "descriptors": int(len(view_cos) + len(crop_cos)),
             "top1_agree": int(sum(top1)), "top1_total": len(top1),
+            "inputs_identical": int(sum(same_input)),
             "position_diff_m_max": pos_max,
             "stage2_position_diff_m_max": float(np.max(stage2)) if stage2 else None,
             "thresholds": {"descriptor_cos_min": MIN_COSINE,

@@ -41,6 +41,7 @@ def test_a_record_agrees_with_itself(recorded, fleet_key, tmp_path):
     # both query views of the three panoramas, and the map's six yaws cut from each
     assert c["descriptors"] == 3 * 2 + 3 * 6 and c["top1_total"] == 3 + 3 * 6
     assert c["descriptor_cos_min"] > 0.999999 and c["top1_agree"] == c["top1_total"]
+    assert c["inputs_identical"] == c["top1_total"]
     assert c["position_diff_m_max"] < 1e-6 and c["stage2_position_diff_m_max"] is not None
     assert c["platform"]["machine"] == c["reference_platform"]["machine"]
 

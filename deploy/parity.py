@@ -28,7 +28,7 @@ import numpy as np
 import onnxruntime as ort
 
 from proteus_edge.calib.equirect import CropSpec
-from proteus_edge.core.bundle import STAGE1_INPUT, STAGE1_OUTPUTS, sha256_file
+from proteus_edge.core.bundle import STAGE1_INPUT, STAGE1_OUTPUTS
 from proteus_edge.core.errors import UserError
 
 RECORD_FORMAT = "proteus-edge-parity/1"
@@ -94,8 +94,9 @@ def record(localizer, frames, metas, label: str | None = None) -> dict:
             map_crops.append({"image": meta["image"], "yaw": yaw, "descriptor": _vec(d[0]),
                               "input_sha256": hashlib.sha256(x.tobytes()).hexdigest(),
                               "top1": int(np.argmax(localizer.descriptors @ q))})
-    files = {name: sha256_file(bundle.file(name)) for name in MODEL_FILES}
-    files.update({m["image"]: sha256_file(bundle.file(m["image"])) for m in metas})
+    # as verified when the bundle was loaded
+    listed = bundle.manifest["files"]
+    files = {name: listed[name]["sha256"] for name in (*MODEL_FILES, *(m["image"] for m in metas))}
     return {"format": RECORD_FORMAT, "release": bundle.release, "bundle_id": bundle.id,
             "files": files, "platform": platform_info(label), "selftest": out,
             "map_crops": map_crops, "wall_s": round(time.monotonic() - t0, 3)}

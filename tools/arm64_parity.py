@@ -89,10 +89,8 @@ def setup(root: Path = ROOT) -> Path:
     return root
 
 
-def install_checkout(root: Path) -> None:
+def install_checkout(target: Path) -> None:
     """This checkout, without its dependencies (the root has the torch-free ones)."""
-    target = root / "opt/proteus"
-    shutil.rmtree(target, ignore_errors=True)
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     # the venv's setuptools when it has one (no download), else pip's isolated build
     isolation = ["--no-build-isolation"] if importlib.util.find_spec("setuptools") else []
@@ -126,15 +124,25 @@ def run(bundle: Path, out: Path, key: Path | None, cpus: list[str], root: Path =
     sh(*cli, "selftest", "--bundle", bundle, *trust, "--repeat", "3",
        "--parity-record", out / "x86.json", "--json", out / "x86-selftest.json",
        "--parity-label", f"{host_cpu()}, native")
-    install_checkout(root)
-    work = root / "work"
-    shutil.rmtree(work, ignore_errors=True)
+    # one folder per run inside the root: runs side by side do not share files
+    (root / "work").mkdir(exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="run-", dir=root / "work"))
+    try:
+        return _run_in(root, work, bundle, out, key, cpus)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _run_in(root: Path, work: Path, bundle: Path, out: Path, key: Path | None,
+            cpus: list[str]) -> dict:
+    inside = "/" + work.relative_to(root).as_posix()       # the same folder, seen in the root
+    install_checkout(work / "proteus")
     shutil.copytree(bundle, work / "bundle")
     shutil.copy2(out / "x86.json", work / "x86.json")
     if key:
         shutil.copy2(key, work / "key.pub")
     env = {"PATH": "/usr/bin:/bin", "HOME": "/work", "LANG": "C.UTF-8",
-           "PYTHONPATH": "/opt/proteus:/opt/deps", "PYTHONNOUSERSITE": "1",
+           "PYTHONPATH": f"{inside}/proteus:/opt/deps", "PYTHONNOUSERSITE": "1",
            "PYTHONDONTWRITEBYTECODE": "1", "PROTEUS_NO_PROGRESS": "1"}
     runs = []
     for cpu in cpus:
@@ -144,11 +152,11 @@ def run(bundle: Path, out: Path, key: Path | None, cpus: list[str], root: Path =
         proc = subprocess.run(
             [shutil.which("chroot", path=os.environ.get("PATH", "") + ":/usr/sbin:/sbin") or
              "chroot", root, "/usr/bin/qemu-aarch64-static", "-cpu", cpu, "/usr/bin/python3",
-             "-m", "proteus_edge.cli", "selftest", "--bundle", "/work/bundle",
-             *(["--key", "/work/key.pub"] if key else ["--allow-unsigned"]),
-             "--repeat", "1", "--ignore-latency", "--parity", "/work/x86.json",
-             "--parity-label", label, "--json", f"/work/{report}",
-             "--parity-record", f"/work/{report[:-5]}.record.json"],
+             "-m", "proteus_edge.cli", "selftest", "--bundle", f"{inside}/bundle",
+             *(["--key", f"{inside}/key.pub"] if key else ["--allow-unsigned"]),
+             "--repeat", "1", "--ignore-latency", "--parity", f"{inside}/x86.json",
+             "--parity-label", label, "--json", f"{inside}/{report}",
+             "--parity-record", f"{inside}/{report[:-5]}.record.json"],
             env=env, capture_output=True, text=True)
         wall = time.monotonic() - t
         cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)

@@ -6,9 +6,10 @@
 `setup` builds an arm64 root from Debian's packages (mmdebstrap, variant extract: python3 and
 the C++ runtime the wheels link, unpacked without running any arm64 maintainer script) in
 .cache/arm64-root, and installs into it PyPI's aarch64 wheels of the edge runtime's
-dependencies at the versions this venv has (so what differs is the platform, not a release);
-pip runs here with --platform, since pip under emulation takes minutes and needs binfmt_misc
-for its subprocesses. A second setup with the same versions does nothing.
+dependencies at the versions this venv has (so what differs is the platform, not a release).
+pip runs here, with --platform, into a plain folder: an arm64 venv's ensurepip starts a
+subprocess, which under user-mode emulation needs a binfmt_misc registration the host may not
+have (this one has none). A second setup with the same versions does nothing.
 
 `run` writes the x86 parity record of BUNDLE here (`proteus-edge selftest --parity-record`),
 installs this checkout into the root (--no-deps: no torch), and runs `proteus-edge selftest
@@ -16,8 +17,8 @@ installs this checkout into the root (--no-deps: no torch), and runs `proteus-ed
 (user-mode emulation, Debian's qemu-user-static) once per --cpu: the selftest's health check
 (its latency under emulation is reported, not judged) and the comparison. OUT gets x86.json,
 aarch64-CPU.json (each selftest report with its parity), aarch64-CPU.record.json (that
-machine's record) and parity.json (the summary). Needs
-root (chroot); no binfmt_misc registration is needed: the static qemu runs the interpreter.
+machine's record) and parity.json (the summary). Needs root (chroot); no binfmt_misc
+registration is needed: the static qemu binary runs the interpreter itself.
 """
 from __future__ import annotations
 

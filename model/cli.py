@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+from proteus_edge.core.errors import UserError
 from proteus_edge.core.report import write_json
 from proteus_edge.core.views import SINGLE, parse_offsets
 
@@ -70,18 +71,34 @@ def register(sub) -> None:
     p.add_argument("--json", help="write the training report here")
     p.set_defaults(func=_train)
 
-    e = sub.add_parser("eval", help="evaluate models by the paper's protocol and device-like ones")
-    e.add_argument("--data", required=True)
+    e = sub.add_parser("eval", help="evaluate models by the paper's protocol and device-like "
+                                    "ones, or stage 1 alone on image folders (vpr)")
+    e.add_argument("--data", help="sim output or an XHZ root (every protocol but vpr)")
     e.add_argument("--models", required=True, nargs="+",
                    help="models folder(s); the first is the main result, the others add table "
-                        "rows (e.g. ablations)")
-    e.add_argument("--protocol", choices=("xhz", "closed-loop", "separate-run"), default="xhz")
+                        "rows (e.g. ablations); with --protocol vpr also a bundle or a stage-1 "
+                        "ONNX file")
+    e.add_argument("--protocol", choices=("xhz", "closed-loop", "separate-run", "vpr"),
+                   default="xhz",
+                   help="vpr: stage 1's place recognition on --db and --queries image folders "
+                        "(R@1/5/10, cosine search on the descriptor output, each image resized "
+                        "whole to the model's input size); needs no torch for a bundle or ONNX")
     e.add_argument("--split", choices=("test", "val"), default="test",
                    help="survey split whose frames are the queries (xhz, closed-loop; the "
                         "training defaults are chosen on val)")
     e.add_argument("--single-view", action="store_true",
                    help="retrieve with the boresight crop alone, as `proteus-edge run "
                         "--single-view` and perspective cameras do")
+    e.add_argument("--db", metavar="DIR", help="vpr: the database images' folder")
+    e.add_argument("--queries", metavar="DIR", help="vpr: the query images' folder")
+    truth = e.add_mutually_exclusive_group()
+    truth.add_argument("--tolerance", type=int, metavar="N",
+                       help="vpr: frame-aligned folders (query i is database image i, both in "
+                            "name order); database images within N frames are positives")
+    truth.add_argument("--gt", metavar="FILE",
+                       help="vpr: ground-truth CSV, one row per query: query,positive[;positive"
+                            "...] (file names in the two folders; an optional header "
+                            "query,positives; rows starting with # are skipped)")
     e.add_argument("--cache", default=".cache/model")
     e.add_argument("--json", help="write the evaluation report here")
     e.set_defaults(func=_eval)
@@ -124,9 +141,33 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
+    if args.protocol == "vpr":
+        return _eval_vpr(args)
+    if args.data is None:
+        raise UserError(f"--protocol {args.protocol} needs --data (the sim output or XHZ root)")
     from proteus_edge.model.evaluate import evaluate_many
     report = evaluate_many(args.data, args.models, args.protocol, args.cache,
                            SINGLE if args.single_view else None, args.split)
+    print(report["markdown"])
+    write_json(args.json, report)
+    return 0
+
+
+def _eval_vpr(args: argparse.Namespace) -> int:
+    """Torch is imported only for a models folder; a bundle or an ONNX runs on ONNX Runtime."""
+    from proteus_edge.core.vpr import Benchmark, torch_free_describer
+
+    if args.db is None or args.queries is None:
+        raise UserError("--protocol vpr needs --db DIR and --queries DIR (image folders)")
+    bench = Benchmark.read(args.db, args.queries, args.tolerance, args.gt)
+    rows = []
+    for path in args.models:
+        model = torch_free_describer(path)
+        if model is None:
+            from proteus_edge.model.vpr import models_describer
+            model = models_describer(path)
+        rows.append(bench.score(model))
+    report = bench.report(rows)
     print(report["markdown"])
     write_json(args.json, report)
     return 0

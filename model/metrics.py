@@ -14,29 +14,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from proteus_edge.core.retrieval import top_k
+from proteus_edge.core.retrieval import l2_normalize, retrieve  # noqa: F401 (callers use metrics.*)
 
 POSITIVE_RADIUS_M = 0.5
 DECKS = ("L0", "L1", "L2", "L3")
 ERROR_KEYS = ("stage1", "stage2", "extrap", "pinit")
-
-
-def l2_normalize(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, np.float32)
-    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
-
-
-def retrieve(query_desc: np.ndarray, db_desc: np.ndarray, k: int = 5, chunk: int = 4096
-             ) -> tuple[np.ndarray, np.ndarray]:
-    """Top-k database rows by cosine similarity for every query: (indices [Q,k], sims [Q,k])."""
-    q = l2_normalize(query_desc)
-    db = l2_normalize(db_desc)
-    idx, sims = [], []
-    for s in range(0, len(q), chunk):
-        top, part = top_k(q[s:s + chunk] @ db.T, k)
-        idx.append(top)
-        sims.append(part)
-    return np.concatenate(idx), np.concatenate(sims)
 
 
 def best_per_group(query_desc: np.ndarray, db_desc: np.ndarray, db_group: np.ndarray,

@@ -131,11 +131,11 @@ class Describer:
     size: tuple[int, int]
     describe: Callable[[np.ndarray], np.ndarray]
     output: str = "descriptor"
+    batch: int = 16             # images per call (a graph with a fixed batch size: that size)
 
 
-def describe_images(model: Describer, paths: list[Path], batch: int = 16,
-                    label: str = "") -> np.ndarray:
-    chunks = [paths[s:s + batch] for s in range(0, len(paths), batch)]
+def describe_images(model: Describer, paths: list[Path], label: str = "") -> np.ndarray:
+    chunks = [paths[s:s + model.batch] for s in range(0, len(paths), model.batch)]
     out = [np.asarray(model.describe(load_batch(c, model.size)), np.float32)
            for c in progress(chunks, description=label or f"vpr: describing {len(paths)} images")]
     desc = np.concatenate(out)
@@ -181,8 +181,16 @@ def onnx_describer(path, size: tuple[int, int] | None = None, threads: int | Non
     if size is None:
         raise UserError(f"{path}: input shape {shape} has no fixed height and width; export "
                         f"stage 1 with its input size")
-    return Describer(name or str(path), kind, (int(size[0]), int(size[1])),
-                     lambda x: sess.run(["descriptor"], {STAGE1_INPUT: x})[0])
+    fixed = shape[0] if shape and isinstance(shape[0], int) and shape[0] > 0 else None
+
+    def describe(x: np.ndarray) -> np.ndarray:
+        n = len(x)
+        if fixed and n < fixed:     # a graph with a fixed batch size: pad the last batch
+            x = np.concatenate([x, np.repeat(x[-1:], fixed - n, axis=0)])
+        return sess.run(["descriptor"], {STAGE1_INPUT: x})[0][:n]
+
+    return Describer(name or str(path), kind, (int(size[0]), int(size[1])), describe,
+                     batch=fixed or 16)
 
 
 def bundle_describer(path, threads: int | None = None) -> Describer:

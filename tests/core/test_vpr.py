@@ -90,6 +90,21 @@ def test_a_ground_truth_file_names_each_querys_positives(tmp_path, stage1, capsy
     assert r["rows"][0]["r1"] == 0.0
 
 
+def test_a_graph_with_a_fixed_batch_size_scores_the_same(tmp_path, stage1, capsys):
+    import onnx
+
+    model = onnx.load(str(stage1))
+    for value in (*model.graph.input, *model.graph.output):
+        value.type.tensor_type.shape.dim[0].dim_value = 5      # 12 images: 5 + 5 + 2 padded
+    fixed = tmp_path / "fixed.onnx"
+    onnx.save(model, str(fixed))
+    db = write_folder(tmp_path / "db", list(range(N)))
+    shifted = write_folder(tmp_path / "shifted", [(i + 3) % N for i in range(N)], noisy=True)
+    rows = report(capsys, tmp_path, "--models", str(stage1), str(fixed), "--db", str(db),
+                  "--queries", str(shifted), "--tolerance", "3")["rows"]
+    assert [r["r1"] for r in rows] == [100.0 * (N - 3) / N] * 2
+
+
 def test_a_bundle_is_scored_without_loading_torch(tmp_path):
     bundle = build_bundle(tmp_path / "bundle", [pano_image(i) for i in range(2)],
                           [(0.0, 0.0), (1.0, 0.0)], ["L0", "L0"])
@@ -147,6 +162,10 @@ def test_bad_folders_files_and_arguments_are_one_line_errors(tmp_path, stage1, c
         capsys, "--protocol", "vpr", "--models", str(texts), "--db", str(db), "--queries",
         str(db), "--tolerance", "0")
     assert "needs --data" in one_line_error(capsys, "--models", str(texts))
+    (tmp_path / "junk.onnx").write_bytes(b"not a graph")
+    assert "cannot be loaded by ONNX Runtime" in one_line_error(
+        capsys, *m[:3], str(tmp_path / "junk.onnx"), "--db", str(db), "--queries", str(db),
+        "--tolerance", "0")
 
     gt = tmp_path / "gt.csv"
     for text, message in (("f0.png,f0.png\nf99.png,f1.png\n", "line 2: query 'f99.png'"),

@@ -46,7 +46,12 @@ def register(sub) -> None:
     e.add_argument("--release", type=int, default=None, metavar="N",
                    help="the release number in the signed manifest; robots refuse one lower "
                         "than they have run (default: the UTC time as YYYYMMDDHHMMSS)")
-    e.add_argument("--tol-r1", type=float, default=1.0, help="max R@1 loss, points (default 1)")
+    e.add_argument("--tol-r1", type=float, default=1.0,
+                   help="R@1 loss, points, accepted even when real: a larger one is refused "
+                        "only when the paired test finds it beyond noise (default 1)")
+    e.add_argument("--r1-alpha", type=float, default=0.05,
+                   help="one-sided level of the paired test (exact McNemar over the test "
+                        "queries, fp32 vs the bundle's stage 1) (default 0.05)")
     e.add_argument("--tol-stage2", type=float, default=5.0,
                    help="max stage-2 mean error increase, %% (default 5)")
     e.add_argument("--threads", type=int, default=2)
@@ -83,7 +88,8 @@ def run_export(args) -> int:
                           stage1_onnx=args.stage1_onnx, camera=args.camera,
                           mount_yaw=args.mount_yaw, sign=args.sign, tar=args.tar,
                           release=args.release,
-                          tol_r1=args.tol_r1, tol_s2_pct=args.tol_stage2, threads=args.threads)
+                          tol_r1=args.tol_r1, r1_alpha=args.r1_alpha,
+                          tol_s2_pct=args.tol_stage2, threads=args.threads)
     try:
         report = export(config, log=lambda s: print(s, file=sys.stderr))
     except ExportToleranceError as exc:

@@ -9,7 +9,8 @@ Steps (each measured and written into the report and the manifest):
  3. the map: every survey crop's descriptor and feature computed with the *exported* stage 1 at
     the bundle's precision, so the map matches what the edge computes
  4. parity fp32 vs bundle precision: R@1/R@5 and stage-2 mean/p90 per deck (paper protocol);
-    the export fails when int8 loses more than the tolerance
+    the export fails when a paired test over the test queries finds the bundle's stage 1
+    worse than fp32 beyond noise and the tolerance, or stage 2's mean error grows past its own
  5. stage 2 to int8 too when that holds accuracy, else fp32 (the report says which and why)
  6. bundle: stage1.onnx, stage2.onnx, map.npz, calib.yaml, selftest/, manifest.json
     (+ signature, + a .tar)
@@ -43,7 +44,7 @@ from proteus_edge.core.xhz import XHZDataset
 from proteus_edge.export import onnx_export as ox
 from proteus_edge.export.onnx_models import OnnxStage1, OnnxStage2Runner, rgb01_batch
 from proteus_edge.export.quantize import QuantSettings, quantize_model, quiet_onnxruntime
-from proteus_edge.export.validate import validate_stage1_onnx
+from proteus_edge.export.validate import R1_ALPHA, paired_r1_test, validate_stage1_onnx
 from proteus_edge.model import metrics
 from proteus_edge.model.data import CropTable, crop_table, history_rows, load_survey, load_view
 from proteus_edge.model.evaluate import score, survey_exits, survey_queries
@@ -76,7 +77,8 @@ class ExportConfig:
     sign: Path | None = None             # ed25519 private key to sign the manifest
     tar: Path | None = None              # also pack the bundle into this reproducible .tar
     release: int | None = None           # the manifest's release (None: core.bundle's default)
-    tol_r1: float = 1.0                  # max R@1 loss, points
+    tol_r1: float = 1.0                  # R@1 loss accepted even when real, points
+    r1_alpha: float = R1_ALPHA           # the paired R@1 test's one-sided level
     tol_s2_pct: float = 5.0              # max stage-2 mean error increase, %
     threads: int = 2                     # ONNX Runtime threads
 
@@ -86,6 +88,8 @@ class ExportConfig:
                             f"{', '.join(PRECISIONS)}")
         if self.calib_images < 1:
             raise UserError("--calib-images must be at least 1")
+        if not 0.0 < self.r1_alpha < 0.5:
+            raise UserError(f"--r1-alpha {self.r1_alpha}: give a level between 0 and 0.5")
         if self.threads < 1:
             raise UserError("--threads must be at least 1")
         if self.release is not None and self.release < 0:
@@ -262,9 +266,10 @@ def choose_map_dtype(s: Survey, m: Map, report: dict):
 
 
 # ---------------------------------------------------------------------- 4.-5. parity
-def _xhz_scores(table, desc, feats, runner, views) -> dict:
-    """The paper's test protocol, scored by model/evaluate.py's code on these arrays."""
-    return score("xhz", table, feats, runner, survey_queries(table, desc, feats, "test", views))[0]
+def _xhz_scores(table, desc, feats, runner, views) -> tuple[dict, dict]:
+    """The paper's test protocol, scored by model/evaluate.py's code on these arrays: the
+    summary and the per-query arrays."""
+    return score("xhz", table, feats, runner, survey_queries(table, desc, feats, "test", views))
 
 
 def _change(a: dict, b: dict) -> dict:
@@ -283,15 +288,17 @@ def evaluate_parity(c: ExportConfig, s: Survey, map32: Map, mapq: Map, s2_fp32: 
                     report: dict) -> dict:
     """fp32 vs the bundle's stage 1, both through the fp32 stage 2; returns both scores."""
     runner32 = OnnxStage2Runner(s2_fp32, s.norm, c.threads)
-    score32 = _xhz_scores(s.table, map32.desc, map32.feat, runner32, s.views)
-    scoreq = _xhz_scores(s.table, mapq.desc, mapq.feat, runner32, s.views)
+    score32, per32 = _xhz_scores(s.table, map32.desc, map32.feat, runner32, s.views)
+    scoreq, perq = _xhz_scores(s.table, mapq.desc, mapq.feat, runner32, s.views)
     report["eval_fp32"], report[f"eval_{c.precision}"] = score32, scoreq
     change = _change(score32, scoreq)
     report["parity_precision"] = change
-    # The tolerance holds on the mean over decks: one deck's test queries are too few to
-    # judge alone (docs/experiments.md); the per-deck changes are reported beside it.
+    # R@1 is judged query by query over every deck's test queries (one deck's are too few
+    # to judge alone, docs/experiments.md), stage 2 on the mean over decks; the per-deck
+    # changes are reported beside them.
+    r1_test = paired_r1_test(per32["hit1"], perq["hit1"], c.r1_alpha, c.tol_r1)
     report["tolerance"] = {"r1_points": c.tol_r1, "stage2_mean_pct": c.tol_s2_pct,
-                           "r1_loss": -change["mean_over_decks"]["r1_change"],
+                           "r1_test": r1_test,
                            "stage2_mean_change_pct":
                                change["mean_over_decks"]["stage2_mean_change_pct"]}
     return {"fp32": score32, c.precision: scoreq}
@@ -319,7 +326,7 @@ def choose_stage2(c: ExportConfig, s: Survey, mapq: Map, s2_fp32: Path, scoreq: 
         c.quant, method="minmax", only_prefixes=STAGE2_INT8_PREFIXES, exclude=(),
         float_first_convs=0), description=f"stage 2 int8 calibration, {len(rows)} tuples")
     score_s2q = _xhz_scores(t, mapq.desc, mapq.feat, OnnxStage2Runner(s2_int8, s.norm, c.threads),
-                            s.views)
+                            s.views)[0]
     loss = 100 * (score_s2q["mean_over_decks"]["stage2_mean"]
                   / scoreq["mean_over_decks"]["stage2_mean"] - 1)
     report["stage2_int8_mean_change_pct"] = loss
@@ -335,14 +342,19 @@ def choose_stage2(c: ExportConfig, s: Survey, mapq: Map, s2_fp32: Path, scoreq: 
 
 def check_tolerance(c: ExportConfig, report: dict) -> None:
     tol = report["tolerance"]
-    loss_r1, loss_s2 = tol["r1_loss"], tol["stage2_mean_change_pct"]
-    if c.precision != "fp32" and (loss_r1 > c.tol_r1 or loss_s2 > c.tol_s2_pct):
+    r1, loss_s2 = tol["r1_test"], tol["stage2_mean_change_pct"]
+    if c.precision != "fp32" and (r1["verdict"] == "refuse" or loss_s2 > c.tol_s2_pct):
         report["failed"] = True
+        lo, hi = r1["r1_change_interval"]
         raise ExportToleranceError(
-            f"{c.precision} stage 1 loses {loss_r1:.1f} points of R@1 and changes stage-2 "
-            f"mean error by {loss_s2:+.1f} % over the decks (tolerance {c.tol_r1} points, "
-            f"{c.tol_s2_pct} %); try --float-first-convs 1 --quant-method minmax (the "
-            f"3-channel stem in float: more exact, a little slower), or --precision fp32",
+            f"{c.precision} stage 1 changes R@1 by {r1['r1_change']:+.1f} points over "
+            f"{r1['n']} test queries ({r1['b_fp32_only']} right only in fp32, "
+            f"{r1['c_int8_only']} only in {c.precision}; McNemar p {r1['p_value']:.3g}, "
+            f"{100 * r1['interval_level']:.0f} % interval {lo:+.1f}..{hi:+.1f}) and stage-2 "
+            f"mean error by {loss_s2:+.1f} % over the decks (refused below p {c.r1_alpha:g} "
+            f"with a loss over {c.tol_r1} points, or over {c.tol_s2_pct} %); try "
+            f"--float-first-convs 1 --quant-method minmax (the 3-channel stem in float: more "
+            f"exact, a little slower), or --precision fp32",
             report)
 
 
@@ -424,6 +436,7 @@ def _manifest_fields(c: ExportConfig, s: Survey, m: Map, map_dtype, selftest: li
         "confidence": json.loads(confidence.read_text()) if confidence.is_file() else None,
         "parity": {"torch_onnx": report["parity_torch_onnx"],
                    "precision": report["parity_precision"],
+                   "r1_test": report["tolerance"]["r1_test"],
                    "fp32": scores["fp32"]["mean_over_decks"],
                    c.precision: scores[c.precision]["mean_over_decks"],
                    "stage2_precision": report["stage2_precision"]},

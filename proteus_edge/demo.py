@@ -35,11 +35,11 @@ PRESETS = {
     "tiny": {"seed": 0, "sim": [],
              "train": ["--input-size", "128", "--s1-epochs", "1", "--s1-anchors", "200",
                        "--epochs", "4"],
-             # About 35 test queries: one query is ~3 points of R@1, and one int8 top-1 that
-             # flips to a look-alike 50 m away moves the stage-2 mean by tens of percent, so
-             # the default tolerances are below what this vessel can measure
-             # (docs/experiments.md, "int8").
-             "export": ["--calib-images", "64", "--tol-r1", "10", "--tol-stage2", "50"],
+             # About 35 test queries: one int8 top-1 that flips to a look-alike 50 m away
+             # moves the stage-2 mean by tens of percent, so its default tolerance is below
+             # what this vessel can measure (docs/experiments.md, "int8"); R@1 keeps the
+             # default, the paired test reads one flipped query as noise.
+             "export": ["--calib-images", "64", "--tol-stage2", "50"],
              "run_speed": "4"},
 }
 PROTOCOLS = ("xhz", "closed-loop", "separate-run")

@@ -76,6 +76,14 @@ def test_export_is_reproducible(two_exports, tiny_xhz):
     recorded = {sha(p) for p in tiny_xhz.glob("survey/*/pano/*.jpg")}
     assert all(sha(bundle / f["image"]) in recorded
                for f in manifest["selftest"])
+    # The paired R@1 test over the test queries is in the report and the manifest.
+    test = two_exports[0][1]["tolerance"]["r1_test"]
+    assert manifest["parity"]["r1_test"] == test
+    assert test["n"] > 0 and test["b_fp32_only"] + test["c_int8_only"] <= test["n"]
+    assert test["r1_change"] == pytest.approx(
+        100 * (test["c_int8_only"] - test["b_fp32_only"]) / test["n"])
+    assert test["r1_change_interval"][0] <= test["r1_change"] <= test["r1_change_interval"][1]
+    assert 0 < test["p_value"] <= 1 and test["verdict"] in ("accept", "refuse")
     # The int8 model really is quantized (not a copy of the fp32 file).
     import onnx
     ops = {n.op_type for n in onnx.load(str(bundle / "stage1.onnx")).graph.node}

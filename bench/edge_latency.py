@@ -1,6 +1,7 @@
 """Edge runtime latency, throughput and memory, replaying 2048x1024 panoramas.
 
     python bench/edge_latency.py [--bundle B] [--source S] [--threads 1] [--json PATH]
+    python bench/edge_latency.py --compare CONFIG_A CONFIG_B [--bundle B] [--json PATH]
 
 Two passes over the same recording, side by side in one run:
   1. real time (--speed 1, 5 Hz loop): end-to-end and per-stage latency, p50/p99. End to end is
@@ -19,6 +20,13 @@ under .cache/bench-edge/ (in a subprocess, which needs the [train] extra): the r
 architecture (EfficientNet-Lite0 + GeM, 320x320, untrained weights, int8 QDQ via export/) and
 stage-2 network, and a synthetic map of --map-size references. The report says which was used.
 Without --source, a recording of synthetic 2048x1024 panoramas is made under .cache/bench-edge/.
+Every report carries the CPU (model, speed flags, whether the exact int8 kernels are on by
+default) and the commit.
+
+--compare measures two runtime configurations in one pass, interleaved frame by frame (A B,
+then B A, ...) on the same decoded frames, so both see the same machine at the same time: p50
+and p99 of each, their ratio B/A, and a 90 % paired bootstrap interval on the p50 ratios. The
+times there are the frame's own work without the log: decode (shared) + localize.
 """
 from __future__ import annotations
 
@@ -173,14 +181,139 @@ def measure(bundle_path: Path, source: str, threads: int, log_dir: Path,
     }
 
 
+# ------------------------------------------------------------------ two configurations
+CONFIG_HELP = """\
+CONFIG is `key=value,...` over the defaults (an empty string or `default`: all defaults):
+  bundle=PATH              the bundle (default: --bundle, else demo-out/bundle or the stand-in)
+  threads=N                ONNX Runtime intra-op threads (default: --threads)
+  views=all|single         retrieve with the bundle's panorama views, or the boresight alone
+  exact_int8=auto|on|off   ONNX Runtime's exact int8 kernels: auto asks for them on x86 CPUs
+                           without VNNI (core/ort_session.py); on/off forces them
+e.g.  --compare threads=1 threads=2
+      --compare exact_int8=on exact_int8=off
+      --compare bundle=demo-out/bundle bundle=fp32-bundle"""
+CONFIG_CHOICES = {"views": ("all", "single"), "exact_int8": ("auto", "on", "off")}
+WARMUP_FRAMES = 3        # left out of the figures: first sessions runs, history filling
+
+
+def parse_config(text: str, defaults: dict) -> dict:
+    """One CONFIG string over `defaults`; ValueError with the fix on a bad one."""
+    cfg = dict(defaults)
+    for item in (part.strip() for part in text.split(",")):
+        if item in ("", "default"):
+            continue
+        key, sep, value = (p.strip() for p in item.partition("="))
+        if not sep or key not in cfg:
+            raise ValueError(f"config {text!r}: {item!r} is not one of "
+                             f"{', '.join(k + '=...' for k in cfg)}")
+        if key == "threads" and not (value.isdigit() and int(value) >= 1):
+            raise ValueError(f"config {text!r}: threads must be a whole number, 1 or more")
+        if value not in CONFIG_CHOICES.get(key, (value,)):
+            raise ValueError(f"config {text!r}: {key} is one of {'|'.join(CONFIG_CHOICES[key])}")
+        cfg[key] = int(value) if key == "threads" else value
+    return cfg
+
+
+def _localizer(cfg: dict):
+    from proteus_edge.core.bundle import load_bundle
+    from proteus_edge.edge.localizer import Localizer, LocalizerConfig
+
+    bundle = load_bundle(Path(cfg["bundle"]), contract=True)
+    exact = {"auto": None, "on": True, "off": False}[cfg["exact_int8"]]
+    # lost thresholds off, as in measure(): stage 2 runs on every frame once the history is full
+    return Localizer(bundle, threads=cfg["threads"], config=LocalizerConfig(
+        min_similarity=-2.0, lost_confidence=-1.0, ok_confidence=-1.0,
+        single_view=cfg["views"] == "single", exact_int8=exact))
+
+
+def _pcts(values) -> dict:
+    import numpy as np
+    v = np.asarray(values, float)
+    return {"p50_ms": float(np.percentile(v, 50)), "p99_ms": float(np.percentile(v, 99))}
+
+
+def paired_ratio(a, b, q: float = 50.0, resamples: int = 2000, seed: int = 0) -> dict:
+    """percentile_q(b) / percentile_q(a) over paired samples (the same frames), with a 90 %
+    bootstrap interval that resamples the frames."""
+    import numpy as np
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    idx = np.random.default_rng(seed).integers(0, len(a), (resamples, len(a)))
+    boot = np.percentile(b[idx], q, axis=1) / np.percentile(a[idx], q, axis=1)
+    return {"ratio": float(np.percentile(b, q) / np.percentile(a, q)),
+            "interval90": [float(np.percentile(boot, 5)), float(np.percentile(boot, 95))]}
+
+
+def compare(cfg_a: dict, cfg_b: dict, source: str) -> dict:
+    """The two configurations' localizers on the same frames, A and B alternating first."""
+    import numpy as np
+    from proteus_edge.edge.sources import min_pano_width_for_crop, open_source
+
+    locs = [_localizer(cfg_a), _localizer(cfg_b)]
+    need = max(min_pano_width_for_crop(l.bundle.crop.width, l.bundle.crop.hfov_deg)
+               for l in locs)
+    src = open_source(source, speed=None, min_pano_width=need)
+    decode, times = [], [{"e2e": [], "localize": [], "stage1": [], "stage2_ran": 0}
+                         for _ in locs]
+    try:
+        for i, frame in enumerate(src):
+            for k in ((0, 1) if i % 2 == 0 else (1, 0)):
+                t = time.perf_counter()
+                est = locs[k].localize(frame)
+                ms = (time.perf_counter() - t) * 1e3
+                if i >= WARMUP_FRAMES:
+                    times[k]["localize"].append(ms)
+                    times[k]["e2e"].append(frame.decode_ms + ms)
+                    times[k]["stage1"].append(est.latency_ms["stage1"])
+                    times[k]["stage2_ran"] += est.stage2_ran
+            if i >= WARMUP_FRAMES:
+                decode.append(frame.decode_ms)
+    finally:
+        src.close()
+    if len(decode) < 10:
+        raise SystemExit(f"--compare: {source} has {len(decode) + WARMUP_FRAMES} frames; "
+                         f"give it at least {10 + WARMUP_FRAMES}")
+    sides = {}
+    for name, cfg, loc, t in zip("ab", (cfg_a, cfg_b), locs, times):
+        sides[name] = {"config": cfg, "bundle_precision": loc.bundle.manifest.get("precision"),
+                       "views": 1 if cfg["views"] == "single" or loc.places is None
+                       else len(loc.view_offsets),
+                       **{k: _pcts(t[k]) for k in ("e2e", "localize", "stage1")},
+                       "stage2_frames": t["stage2_ran"]}
+    a, b = times
+    ratio = {f"{k}_p50": paired_ratio(a[k], b[k]) for k in ("e2e", "localize", "stage1")}
+    ratio |= {f"{k}_p99": float(np.percentile(b[k], 99) / np.percentile(a[k], 99))
+              for k in ("e2e", "stage1")}
+    return {"mode": "compare", "source": source, "frames": len(decode),
+            "warmup_frames": WARMUP_FRAMES, "order": "interleaved per frame, A B then B A",
+            "decode": _pcts(decode), "a": sides["a"], "b": sides["b"], "b_over_a": ratio}
+
+
+def compare_table(result: dict) -> str:
+    rows = [f"{'':10} {'e2e p50':>9} {'e2e p99':>9} {'stage1 p50':>11} {'stage1 p99':>11}"]
+    for name in "ab":
+        side = result[name]
+        rows.append(f"{name.upper() + ' ' + side['bundle_precision']:10} "
+                    f"{side['e2e']['p50_ms']:9.1f} {side['e2e']['p99_ms']:9.1f} "
+                    f"{side['stage1']['p50_ms']:11.1f} {side['stage1']['p99_ms']:11.1f}")
+    r = result["b_over_a"]
+    lo, hi = r["e2e_p50"]["interval90"]
+    rows.append(f"{'B/A':10} {r['e2e_p50']['ratio']:9.3f} {r['e2e_p99']:9.3f} "
+                f"{r['stage1_p50']['ratio']:11.3f} {r['stage1_p99']:11.3f}   "
+                f"(e2e p50 ratio 90 % interval {lo:.3f}..{hi:.3f}; ms, {result['frames']} frames)")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog=CONFIG_HELP,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", default=None)
     ap.add_argument("--source", default=None)
     ap.add_argument("--frames", type=int, default=120, help="frames of the synthetic recording")
     ap.add_argument("--map-size", type=int, default=6000, help="stand-in map references")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--compare", nargs=2, metavar=("CONFIG_A", "CONFIG_B"),
+                    help="measure two configurations interleaved in one run (CONFIG below)")
     ap.add_argument("--build-standin", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.build_standin:
@@ -200,6 +333,20 @@ def main(argv=None) -> int:
         if not rec.is_file():
             make_recording(rec, args.frames)
         source = str(rec)
+    from proteus_edge.core.report import cpu_info, git_commit, write_json
+    machine = {"cpu": cpu_info(), **git_commit(REPO)}
+    if args.compare:
+        defaults = {"bundle": str(bundle), "threads": args.threads, "views": "all",
+                    "exact_int8": "auto"}
+        try:
+            cfg_a, cfg_b = (parse_config(text, defaults) for text in args.compare)
+        except ValueError as exc:
+            ap.error(str(exc))
+        result = {**compare(cfg_a, cfg_b, source), "labels": list(args.compare), **machine}
+        print(json.dumps(result, indent=2))
+        print(compare_table(result), file=sys.stderr)
+        write_json(args.json, result)
+        return 0
     with tempfile.TemporaryDirectory() as tmp:
         result = measure(bundle, source, args.threads, Path(tmp))
         if len(result["views"]) > 1:
@@ -207,10 +354,9 @@ def main(argv=None) -> int:
             result["single_view"] = {k: single[k] for k in (
                 "e2e_p50_ms", "e2e_p99_ms", "stages", "throughput_fps")}
             result["views_vs_single_view_e2e_p50"] = result["e2e_p50_ms"] / single["e2e_p50_ms"]
+    result |= machine
     print(json.dumps(result, indent=2))
-    if args.json:
-        from proteus_edge.core.report import write_json
-        write_json(args.json, result)
+    write_json(args.json, result)
     return 0
 
 

@@ -37,6 +37,7 @@ from edge_testkit import (PtyReader, build_bundle, jpeg, pano_image, truth_xy,  
 from proteus_edge.core.bundle import (TrustStore, generate_keypair, load_bundle,  # noqa: E402
                                       pack_bundle, sign_bundle)
 from proteus_edge.core.errors import UserError  # noqa: E402
+from proteus_edge.core.report import cpu_info, git_commit  # noqa: E402
 from proteus_edge.deploy.flash import PHASES, Layout, boot_check, flash  # noqa: E402
 from proteus_edge.deploy.trust import add_key  # noqa: E402
 from proteus_edge.firmware_bridge import protocol  # noqa: E402
@@ -546,8 +547,7 @@ def main(argv=None) -> int:
     if args.camera_gap <= 0:
         print("faults.py: error: --camera-gap must be positive", file=sys.stderr)
         return 2
-    vessels = _load("bench_vessels", REPO / "bench" / "vessels.py")
-    cpu, commit = vessels.cpu_info(), vessels.git_commit()
+    cpu, commit = cpu_info(), git_commit()
     print(f"CPU {cpu['model']} ({cpu['cores']} cores); commit {commit['commit'] or 'unknown'}"
           f"{' (with uncommitted changes)' if commit['dirty'] else ''}")
     with tempfile.TemporaryDirectory(prefix="proteus-faults-") as tmp:

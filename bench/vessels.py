@@ -25,15 +25,12 @@ from __future__ import annotations
 import argparse
 import json
 import operator
-import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 from proteus_edge.core.errors import UserError
-from proteus_edge.core.report import write_json
+from proteus_edge.core.report import cpu_info, git_commit, write_json
 from proteus_edge.demo import PRESETS, PROTOCOLS, STEP_CODE, Steps
 from proteus_edge.model import targets as T
 
@@ -226,38 +223,6 @@ def summarize(vessels: list[dict]) -> dict:
     return {"by_role": by_role, "all": {"seeds": [v["seed"] for v in vessels],
                                         "figures": spreads(vessels)},
             "targets_on": [v["seed"] for v in held], "targets": rows}
-
-
-# ------------------------------------------------------------------------ the machine
-def cpu_info(path: Path = Path("/proc/cpuinfo")) -> dict:
-    """The first CPU's model name and the int8 kernels' flags (the kernel's view, Linux)."""
-    model, flags = None, None
-    try:
-        for line in path.read_text().splitlines():
-            key, _, val = (part.strip() for part in line.partition(":"))
-            if key == "model name" and model is None:
-                model = val
-            elif key == "flags" and flags is None:
-                flags = set(val.split())
-    except OSError:
-        pass
-    model, flags = model or platform.processor() or platform.machine(), flags or set()
-    return {"model": model, "machine": platform.machine(), "cores": os.cpu_count(),
-            "avx2": "avx2" in flags, "avx512_vnni": "avx512_vnni" in flags}
-
-
-def git_commit(repo: Path = REPO) -> dict:
-    def git(*args):
-        try:
-            r = subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True,
-                               timeout=30)
-        except (OSError, subprocess.TimeoutExpired):
-            return None
-        return r.stdout.strip() if r.returncode == 0 else None
-
-    head = git("rev-parse", "HEAD")
-    dirty = git("status", "--porcelain", "--untracked-files=no")
-    return {"commit": head, "dirty": None if dirty is None else bool(dirty)}
 
 
 # ------------------------------------------------------------------------ tables

@@ -35,9 +35,11 @@ def int8_pairs_saturate(cpuinfo: Path = Path("/proc/cpuinfo"), machine: str | No
     return False
 
 
-def session_options(threads: int = 1):
+def session_options(threads: int = 1, exact_int8: bool | None = None):
     """Options for every inference session: `threads` intra-op threads, one inter-op, full
-    graph optimization, exact int8 on CPUs whose fast kernel saturates."""
+    graph optimization, exact int8 on CPUs whose fast kernel saturates. `exact_int8` True or
+    False forces the exact kernels on or off (None: by the CPU), so their cost can be measured;
+    off is safe only for models whose pairs cannot saturate (export's 7-bit weights)."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
@@ -45,6 +47,6 @@ def session_options(threads: int = 1):
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    if int8_pairs_saturate():
+    if int8_pairs_saturate() if exact_int8 is None else exact_int8:
         opts.add_session_config_entry("session.x64quantprecision", "1")
     return opts

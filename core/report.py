@@ -1,9 +1,12 @@
-"""Machine-readable JSON reports and rich progress bars shared by every command."""
+"""Machine-readable JSON reports and rich progress bars shared by every command, and the
+machine and commit a benchmark's figures were measured on."""
 from __future__ import annotations
 
 import json
 import math
 import os
+import platform
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any, Iterable, Iterator, TypeVar
@@ -92,3 +95,48 @@ def progress(items: Iterable[T], total: int | None = None, description: str = ""
         for item in items:
             yield item
             bar.advance()
+
+
+# ------------------------------------------------------------------------ the machine
+# The CPU flags the runtime's speed turns on: SIMD width, and the int8 dot products (VNNI,
+# AMX; asimddp on ARM) that decide ONNX Runtime's int8 kernel (core/ort_session.py).
+SPEED_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512_vnni",
+               "avx_vnni", "avx512_bf16", "amx_int8", "amx_bf16", "asimd", "asimddp", "sve")
+
+
+def cpu_info(path: Path = Path("/proc/cpuinfo")) -> dict:
+    """The first CPU's model name and speed flags (the kernel's view, Linux), and whether the
+    runtime asks ONNX Runtime for its exact int8 kernels on it by default."""
+    from proteus_edge.core.ort_session import int8_pairs_saturate
+
+    model, flags = None, None
+    try:
+        for line in Path(path).read_text().splitlines():
+            key, _, val = (part.strip() for part in line.partition(":"))
+            if key == "model name" and model is None:
+                model = val
+            elif key in ("flags", "Features") and flags is None:
+                flags = set(val.split())
+    except OSError:
+        pass
+    model, flags = model or platform.processor() or platform.machine(), flags or set()
+    return {"model": model, "machine": platform.machine(), "cores": os.cpu_count(),
+            "avx2": "avx2" in flags, "avx512_vnni": "avx512_vnni" in flags,
+            "flags": [f for f in SPEED_FLAGS if f in flags],
+            "int8_exact_kernels": int8_pairs_saturate(path)}
+
+
+def git_commit(repo: Path = Path(__file__).resolve().parents[1]) -> dict:
+    """HEAD of the checkout at `repo` and whether tracked files differ from it (None where git
+    cannot tell, e.g. an installed package)."""
+    def git(*args):
+        try:
+            r = subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True,
+                               timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return r.stdout.strip() if r.returncode == 0 else None
+
+    head = git("rev-parse", "HEAD")
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": head, "dirty": None if dirty is None else bool(dirty)}

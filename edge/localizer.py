@@ -85,6 +85,9 @@ class LocalizerConfig:
     # stage-1 pass per frame instead of one per view, for a board that cannot afford the views
     # (the models were trained with them, so expect the single-crop figures or worse)
     single_view: bool = False
+    # ONNX Runtime's exact int8 kernels: None asks for them on CPUs whose fast kernel saturates
+    # (core/ort_session.py); True/False forces them, to measure what they cost
+    exact_int8: bool | None = None
 
     def tracker(self) -> TrackerConfig:
         return TrackerConfig(**{f.name: getattr(self, f.name) for f in fields(TrackerConfig)})
@@ -133,7 +136,7 @@ class Localizer:
 
         # --- ONNX Runtime sessions (one thread by default: the edge's one core)
         self.threads = max(1, int(threads))
-        opts = session_options(self.threads)
+        opts = session_options(self.threads, self.config.exact_int8)
         try:
             self.stage1 = ort.InferenceSession(str(bundle.file("stage1.onnx")), opts,
                                                providers=["CPUExecutionProvider"])

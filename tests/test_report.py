@@ -37,3 +37,21 @@ def test_write_json_makes_numpy_and_nan_valid_json(tmp_path):
     write_json(path, {"a": np.float32(1.5), "b": np.arange(2), "c": math.nan, "d": tmp_path})
     assert json.loads(path.read_text()) == {"a": 1.5, "b": [0, 1], "c": None, "d": str(tmp_path)}
     assert not list(path.parent.glob("*.tmp"))
+
+
+def test_cpu_info_names_the_model_and_the_speed_flags(tmp_path):
+    from proteus_edge.core.report import cpu_info
+
+    info = tmp_path / "cpuinfo"
+    for flags, exact in (("fpu sse4_2 avx avx2 fma", True),
+                         ("fpu avx2 avx512f avx512_vnni amx_int8 amx_tile", False)):
+        info.write_text(f"processor\t: 0\nmodel name\t: Some CPU 7B13\nflags\t\t: {flags}\n\n"
+                        f"processor\t: 1\nmodel name\t: other\nflags\t\t: fpu\n")
+        cpu = cpu_info(info)
+        assert cpu["model"] == "Some CPU 7B13" and cpu["cores"] >= 1
+        assert cpu["flags"] == [f for f in ("sse4_2", "avx", "avx2", "fma", "avx512f",
+                                            "avx512_vnni", "amx_int8") if f in flags.split()]
+        if cpu["machine"] in ("x86_64", "AMD64"):
+            assert cpu["int8_exact_kernels"] is exact
+    missing = cpu_info(tmp_path / "missing")
+    assert missing["model"] and missing["flags"] == [] and not missing["int8_exact_kernels"]

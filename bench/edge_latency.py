@@ -321,8 +321,18 @@ def main(argv=None) -> int:
         return 0
     os.environ.setdefault("PROTEUS_NO_PROGRESS", "1")
     bundle = Path(args.bundle) if args.bundle else DEMO_BUNDLE
-    if args.bundle is None and not DEMO_BUNDLE.is_dir():
+    standin = args.bundle is None and not DEMO_BUNDLE.is_dir()
+    if standin:
         bundle = CACHE / f"standin-{args.map_size}"
+    configs = None
+    if args.compare:          # a bad CONFIG is refused before anything is built
+        defaults = {"bundle": str(bundle), "threads": args.threads, "views": "all",
+                    "exact_int8": "auto"}
+        try:
+            configs = [parse_config(text, defaults) for text in args.compare]
+        except ValueError as exc:
+            ap.error(str(exc))
+    if standin:
         if not (bundle / "manifest.json").is_file():
             print(f"no demo bundle: building a stand-in at {bundle} (once)", file=sys.stderr)
             subprocess.run([sys.executable, __file__, "--build-standin", str(bundle),
@@ -335,14 +345,12 @@ def main(argv=None) -> int:
         source = str(rec)
     from proteus_edge.core.report import cpu_info, git_commit, write_json
     machine = {"cpu": cpu_info(), **git_commit(REPO)}
-    if args.compare:
-        defaults = {"bundle": str(bundle), "threads": args.threads, "views": "all",
-                    "exact_int8": "auto"}
+    if configs:
+        from proteus_edge.core.errors import UserError
         try:
-            cfg_a, cfg_b = (parse_config(text, defaults) for text in args.compare)
-        except ValueError as exc:
+            result = {**compare(*configs, source), "labels": list(args.compare), **machine}
+        except UserError as exc:       # e.g. a bundle= that is not a bundle
             ap.error(str(exc))
-        result = {**compare(cfg_a, cfg_b, source), "labels": list(args.compare), **machine}
         print(json.dumps(result, indent=2))
         print(compare_table(result), file=sys.stderr)
         write_json(args.json, result)

@@ -55,6 +55,15 @@ def test_a_bad_config_is_refused_in_one_line(text, message, capsys):
     assert exit_.value.code == 2 and "error: config" in err[-1]
 
 
+def test_a_config_naming_no_bundle_is_refused_in_one_line(scene, tmp_path, capsys):
+    rec, bundle = scene
+    with pytest.raises(SystemExit) as exit_:
+        bench.main(["--bundle", str(bundle), "--source", str(rec), "--compare", "",
+                    f"bundle={tmp_path / 'nothing'}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 2 and str(tmp_path / "nothing") in err[-1]
+
+
 def test_the_paired_ratio_and_its_interval():
     a = np.arange(1.0, 101.0)
     same = bench.paired_ratio(a, 2 * a)

@@ -252,6 +252,7 @@ def compare(cfg_a: dict, cfg_b: dict, source: str) -> dict:
     need = max(min_pano_width_for_crop(l.bundle.crop.width, l.bundle.crop.hfov_deg)
                for l in locs)
     src = open_source(source, speed=None, min_pano_width=need)
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     decode, times = [], [{"e2e": [], "localize": [], "stage1": [], "stage2_ran": 0}
                          for _ in locs]
     try:
@@ -269,6 +270,8 @@ def compare(cfg_a: dict, cfg_b: dict, source: str) -> dict:
                 decode.append(frame.decode_ms)
     finally:
         src.close()
+    # the share of a core the process got: far below the threads asked for on a busy machine
+    cpu_share = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
     if len(decode) < 10:
         raise SystemExit(f"--compare: {source} has {len(decode) + WARMUP_FRAMES} frames; "
                          f"give it at least {10 + WARMUP_FRAMES}")
@@ -285,7 +288,7 @@ def compare(cfg_a: dict, cfg_b: dict, source: str) -> dict:
               for k in ("e2e", "stage1")}
     return {"mode": "compare", "source": source, "frames": len(decode),
             "warmup_frames": WARMUP_FRAMES, "order": "interleaved per frame, A B then B A",
-            "decode": _pcts(decode), "a": sides["a"], "b": sides["b"], "b_over_a": ratio}
+            "cpu_share": cpu_share, "decode": _pcts(decode), "a": sides["a"], "b": sides["b"], "b_over_a": ratio}
 
 
 def compare_table(result: dict) -> str:
@@ -299,7 +302,8 @@ def compare_table(result: dict) -> str:
     lo, hi = r["e2e_p50"]["interval90"]
     rows.append(f"{'B/A':10} {r['e2e_p50']['ratio']:9.3f} {r['e2e_p99']:9.3f} "
                 f"{r['stage1_p50']['ratio']:11.3f} {r['stage1_p99']:11.3f}   "
-                f"(e2e p50 ratio 90 % interval {lo:.3f}..{hi:.3f}; ms, {result['frames']} frames)")
+                f"(e2e p50 ratio 90 % interval {lo:.3f}..{hi:.3f}; ms, "
+                f"{result['frames']} frames, {result['cpu_share']:.2f} of a core)")
     return "\n".join(rows)
 
 

@@ -110,6 +110,7 @@ def test_compare_measures_both_configs_on_the_same_frames(scene, tmp_path, capsy
     ratio = result["b_over_a"]["e2e_p50"]
     assert ratio["ratio"] == pytest.approx(b["e2e"]["p50_ms"] / a["e2e"]["p50_ms"])
     assert ratio["interval90"][0] <= ratio["ratio"] <= ratio["interval90"][1]
+    assert 0 < result["cpu_share"] < 3           # of a core, with at most 2 threads
     cpu = result["cpu"]
     assert cpu["model"] and isinstance(cpu["int8_exact_kernels"], bool)
     assert result["commit"] and result["labels"] == ["views=single", "threads=2,exact_int8=on"]

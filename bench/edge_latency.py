@@ -288,7 +288,8 @@ def compare(cfg_a: dict, cfg_b: dict, source: str) -> dict:
               for k in ("e2e", "stage1")}
     return {"mode": "compare", "source": source, "frames": len(decode),
             "warmup_frames": WARMUP_FRAMES, "order": "interleaved per frame, A B then B A",
-            "cpu_share": cpu_share, "decode": _pcts(decode), "a": sides["a"], "b": sides["b"], "b_over_a": ratio}
+            "cpu_share": cpu_share, "decode": _pcts(decode), "a": sides["a"], "b": sides["b"],
+            "b_over_a": ratio}
 
 
 def compare_table(result: dict) -> str:

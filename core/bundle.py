@@ -7,6 +7,10 @@ robot runs this module (`flash`, `selftest`, `run`), the export writes with it.
                                (MANIFEST_SCHEMA)
     BUNDLE/manifest.json.sig   ed25519 signature over the exact manifest bytes (hex)
     BUNDLE/stage1.onnx, stage2.onnx, map.npz, calib.yaml, selftest/*.jpg
+    BUNDLE/map_features.npy, map_index.faiss   (optional, named by manifest `map`: the stage-2
+                               features memory-mapped by the edge, the retrieval index; a
+                               bundle without them keeps the features in map.npz and searches
+                               exactly)
 
 Trust: whatever installs or runs a bundle (`flash`, `selftest`, `run`, `service`) passes
 `trust` to load_bundle: a TrustStore (`<root>/etc/proteus-edge/trusted/*.pub`) or one public
@@ -53,6 +57,8 @@ FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 SIGNATURE = "manifest.json.sig"
 REQUIRED_FILES = ("stage1.onnx", "stage2.onnx", "map.npz", "calib.yaml")
+MAP_FEATURES_FILE = "map_features.npy"
+MAP_INDEX_FILE = "map_index.faiss"
 
 # The model IO contract the edge runtime speaks (docs/design.md, "Contracts").
 STAGE1_INPUT = "image"                              # float32 [N,3,H,W] RGB 0..1
@@ -128,7 +134,20 @@ MANIFEST_SCHEMA = {
             "type": "object",
             "properties": {"view_offsets_deg": {"type": "array", "items": {"type": "integer"},
                                                 "minItems": 1}}},
-        "map": _OBJECT,
+        "map": {
+            "type": "object",
+            "properties": {
+                "features_file": {"type": "string"},
+                "index": {
+                    "type": "object",
+                    "required": ["file", "factory", "shortlist", "view_offsets_deg"],
+                    "properties": {"file": {"type": "string"}, "factory": {"type": "string"},
+                                   "nprobe": {"type": "integer", "minimum": 1},
+                                   "ef_search": {"type": "integer", "minimum": 1},
+                                   "shortlist": {"type": "integer", "minimum": 1},
+                                   "view_offsets_deg": {"type": "array",
+                                                        "items": {"type": "integer"},
+                                                        "minItems": 1}}}}},
         "precision": {"enum": ["int8", "fp16", "fp32"]},
         "stage2_precision": {"enum": ["int8", "fp16", "fp32"]},
         "latency_budget_ms": _POSITIVE,

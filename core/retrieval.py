@@ -13,3 +13,145 @@ def top_k(sims: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     part = np.take_along_axis(sims, top, axis=-1)
     order = np.argsort(-part, axis=-1)
     return np.take_along_axis(top, order, axis=-1), np.take_along_axis(part, order, axis=-1)
+
+
+# ------------------------------------------------------------------ the map's search
+# A map's place descriptors are unit vectors, so cosine order is L2 order, which a shift (the
+# mean) and a rotation (PCA) keep: the index searches the leading PCA components of the centred
+# descriptors with an inverted file, and a short list is re-ranked exactly. Product quantization
+# of the full vectors was measured and dropped: the map's rows are too alike for its codes
+# (docs/experiments.md, "A 100k-crop map").
+INDEX_PCA_DIM = 64
+INDEX_NPROBE = 16
+INDEX_SHORTLIST = 64
+
+
+def index_layout(n: int, dim: int) -> dict:
+    """The index parameters for `n` rows of `dim` values: about 4·sqrt(n) inverted lists, with
+    the 39 training rows per list that k-means asks for."""
+    nlist = max(1, min(int(4 * np.sqrt(n)), n // 39))
+    return {"factory": f"PCA{min(INDEX_PCA_DIM, dim)},IVF{nlist},Flat",
+            "nprobe": min(INDEX_NPROBE, nlist), "shortlist": INDEX_SHORTLIST}
+
+
+def build_index(places: np.ndarray, layout: dict, seed: int = 0, max_train: int | None = None):
+    """The faiss index over the map's place descriptors [M, D] (unit rows), trained on up to
+    64 rows per inverted list (or `max_train`)."""
+    import faiss
+
+    places = np.ascontiguousarray(places, np.float32)
+    index = faiss.index_factory(places.shape[1], layout["factory"])
+    try:
+        n_train = 64 * faiss.extract_index_ivf(index).nlist
+    except RuntimeError:            # no inverted file (a graph): all rows
+        n_train = len(places)
+    n_train = min(n_train, max_train or n_train)
+    rng = np.random.default_rng(seed)
+    train = places if len(places) <= n_train else \
+        places[np.sort(rng.choice(len(places), n_train, replace=False))]
+    index.train(train)
+    index.add(places)
+    return index
+
+
+def write_index(index, path) -> None:
+    import faiss
+
+    faiss.write_index(index, str(path))
+
+
+def read_index(path):
+    import faiss
+
+    return faiss.read_index(str(path))
+
+
+class ExactSearch:
+    """Cosine against every row of a unit float32 matrix [M, D]: one matrix-vector product."""
+
+    def __init__(self, matrix: np.ndarray, sims: np.ndarray | None = None):
+        self.matrix = matrix
+        self.sims = np.empty(len(matrix), np.float32) if sims is None else sims
+
+    def search(self, q: np.ndarray, k: int):
+        """(rows, similarities) of the best `k`, or None when a similarity is not finite."""
+        np.dot(self.matrix, q, out=self.sims)
+        if not np.isfinite(self.sims).all():
+            return None
+        return top_k(self.sims, k)
+
+    def best_in(self, rows: np.ndarray) -> tuple:
+        """The best of `rows` for the last query searched."""
+        row = int(rows[np.argmax(self.sims[rows])])
+        return row, float(self.sims[row])
+
+
+class IndexSearch:
+    """Candidates from the map index, re-ranked by their exact cosine: place descriptors of the
+    short list alone, made from the map's crop descriptors `desc` [M, D] (as stored) and their
+    view partners [M, V] (core/views.py), so a re-ranked similarity is the exact search's."""
+
+    def __init__(self, index, desc: np.ndarray, partners: np.ndarray, shortlist: int,
+                 nprobe: int | None = None, ef_search: int | None = None):
+        import faiss
+
+        self.faiss = faiss
+        self.index = index
+        self.desc = desc
+        self.partners = partners
+        self.shortlist = int(shortlist)
+        self.pretransform = isinstance(index, faiss.IndexPreTransform)
+        inner = faiss.downcast_index(index.index) if self.pretransform else index
+        # an inverted file (nprobe of its lists), else an HNSW graph (ef_search)
+        self.nlist = inner.nlist if hasattr(inner, "nlist") else None
+        self.nprobe = int(nprobe or 1)
+        self.ef_search = int(ef_search or max(2 * self.shortlist, 64))
+        self.params = self._params(None, self.nprobe)
+        self._q = None
+        self._selectors: dict = {}
+
+    def _params(self, selector, nprobe: int):
+        f = self.faiss
+        extra = {} if selector is None else {"sel": selector}
+        inner = f.SearchParametersIVF(nprobe=int(nprobe), **extra) if self.nlist is not None \
+            else f.SearchParametersHNSW(efSearch=self.ef_search, **extra)
+        return f.SearchParametersPreTransform(index_params=inner) if self.pretransform else inner
+
+    def exact(self, rows: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """The exact cosines of `rows`: core/views.place_descriptors' arithmetic on those rows
+        alone, in float32 (it agrees with the whole map's to ~1e-7)."""
+        parts = self.partners[rows]
+        u = self.desc[np.maximum(parts, 0)].astype(np.float32)              # [K, V, D]
+        u *= ((parts >= 0) / np.maximum(np.linalg.norm(u, axis=2), 1e-12))[:, :, None]
+        u = u.reshape(len(rows), -1)
+        return (u @ q) / np.maximum(np.linalg.norm(u, axis=1), 1e-12)
+
+    def _ranked(self, q: np.ndarray, k: int, params):
+        _, found = self.index.search(q[None], self.shortlist, params=params)
+        cand = found[0][found[0] >= 0]
+        if not len(cand):
+            return None
+        sims = self.exact(cand, q).astype(np.float32)
+        if not np.isfinite(sims).all():
+            return None
+        order = np.argsort(-sims, kind="stable")[:k]
+        return cand[order], sims[order]
+
+    def search(self, q: np.ndarray, k: int):
+        q = np.ascontiguousarray(q, np.float32)
+        if not np.isfinite(q).all():
+            return None
+        self._q = q
+        return self._ranked(q, k, self.params)
+
+    def best_in(self, rows: np.ndarray) -> tuple:
+        """The best of `rows` for the last query: every inverted list, those rows alone."""
+        key = (int(rows[0]), int(rows[-1]), len(rows))
+        if key not in self._selectors:
+            ids = np.ascontiguousarray(rows, np.int64)
+            sel = self.faiss.IDSelectorBatch(len(ids), self.faiss.swig_ptr(ids))
+            self._selectors[key] = (ids, sel, self._params(sel, self.nlist or 1))
+        got = self._ranked(self._q, 1, self._selectors[key][2])
+        if got is None:
+            return None, None
+        return int(got[0][0]), float(got[1][0])

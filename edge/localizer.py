@@ -3,8 +3,9 @@
 Per frame: query crop in the map's geometry (a panorama: the crop at the mount yaw, and one at
 each further view offset of the manifest's `retrieval`, through the cached remap tables; a
 perspective camera: its precomputed undistort-and-reproject tables) -> stage 1 (descriptor +
-feature, one batched pass over the views) -> exact top-K cosine search (one matrix-vector product
-against the precomputed float32 map matrix: place descriptors of proteus_edge.core.views for a
+feature, one batched pass over the views) -> top-K cosine search (core/retrieval.py: the bundle's
+map index with an exact re-rank of its short list, or in a bundle without one a matrix-vector
+product against the float32 map matrix; place descriptors of proteus_edge.core.views for a
 panorama, the crop descriptors for a perspective camera's single view) -> the tracker
 (core/tracker.py: deck with hysteresis and the deck-exit rule, the best reference on the held
 deck, history kept honest) -> stage 2 with
@@ -27,6 +28,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -40,7 +42,7 @@ from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_OUTPU
                                       Bundle, check_model_io)
 from proteus_edge.core.policy import (OK_CONFIDENCE, confidence_model, cues, predict, sent_as_ok,
                                       stated_confidence)
-from proteus_edge.core.retrieval import top_k
+from proteus_edge.core.retrieval import ExactSearch, IndexSearch, read_index
 from proteus_edge.core.tracker import Tracker, TrackerConfig
 from proteus_edge.core.errors import UserError
 from proteus_edge.core.ort_session import session_options
@@ -52,9 +54,11 @@ MAP_KEYS = ("descriptors", "features", "positions", "yaw", "deck", "source_ids")
 
 
 def limit_blas_threads(n: int) -> None:
-    """Pin numpy's BLAS to `n` threads (the retrieval matmul). On a busy 2-core board a
-    multi-threaded sgemv was measured 16x slower than one thread (14.8 vs 0.9 ms for 6000x512)."""
+    """Pin numpy's BLAS (the retrieval matmul) and the map index's OpenMP to `n` threads. On a
+    busy 2-core board a multi-threaded sgemv was measured 16x slower than one thread (14.8 vs
+    0.9 ms for 6000x512)."""
     threadpool_limits(limits=n, user_api="blas")
+    threadpool_limits(limits=n, user_api="openmp")
 
 
 @dataclass
@@ -155,7 +159,6 @@ class Localizer:
         self._rgb = np.empty((h, w, 3), np.uint8)
         self._hwc = np.empty((h, w, 3), np.float32)
         self._input = np.empty((len(self.view_offsets), 3, h, w), np.float32)
-        self._sims = np.empty(len(self.positions), np.float32)
         f = self.features.shape[1]
         self._qf = np.empty((1, f), np.float32)
         self._rf = np.empty((1, 3, f), np.float32)
@@ -208,49 +211,78 @@ class Localizer:
         self.calibrated = confidence_model(cal, several_views=True)
         self.calibrated_single = confidence_model(cal, several_views=False)
 
+    def _map_file(self, name) -> Path:
+        """A map file the manifest's `map` names: one the manifest lists (so verified)."""
+        if not isinstance(name, str) or name not in self.bundle.manifest["files"]:
+            raise UserError(f"bundle {self.bundle.path}: manifest map names {name!r}, which is "
+                            f"not among its files; re-export the bundle")
+        return self.bundle.file(name)
+
     def _load_map(self) -> None:
+        """map.npz, and where the manifest's `map` names them (bundles exported with a map
+        index), the stage-2 features as an uncompressed .npy memory-mapped (a frame reads one
+        row) and the faiss index (core/retrieval.py). Older bundles search exactly, in memory."""
         path = self.bundle.file("map.npz")
+        info = self.bundle.manifest.get("map") or {}
+        features_file, index_info = info.get("features_file"), info.get("index")
+        keys = MAP_KEYS if features_file is None else [k for k in MAP_KEYS if k != "features"]
         try:
             data = np.load(path, allow_pickle=False)
-            missing = [k for k in MAP_KEYS if k not in data.files]
+            missing = [k for k in keys if k not in data.files]
             if missing:
                 raise UserError(f"{path}: map lacks {missing}")
-            desc = np.asarray(data["descriptors"], np.float32)
-            feats = np.asarray(data["features"])
+            raw = np.asarray(data["descriptors"])
+            if features_file is None:
+                feats = np.asarray(data["features"])
+            else:
+                fpath = self._map_file(features_file)
+                feats = np.load(fpath, mmap_mode="r", allow_pickle=False)
             if feats.dtype not in (np.float16, np.float32):
                 feats = feats.astype(np.float32)
             pos = np.asarray(data["positions"], np.float64)
             yaw = np.asarray(data["yaw"], np.float32)
             deck = np.asarray(data["deck"], np.int64)
             ids = [str(s) for s in data["source_ids"]]
+            partners = np.asarray(data["view_partners"], np.int64) \
+                if "view_partners" in data.files else None
         except (OSError, ValueError) as exc:
             raise UserError(f"{path}: cannot read the map ({exc})") from None
-        m = len(desc)
-        if m == 0 or desc.ndim != 2 or feats.shape[0] != m or pos.shape != (m, 2) or \
-                len(yaw) != m or len(deck) != m or len(ids) != m:
-            raise UserError(f"{path}: map arrays disagree in length (descriptors {desc.shape}, "
+        m = len(raw)
+        if m == 0 or raw.ndim != 2 or feats.ndim != 2 or feats.shape[0] != m or \
+                pos.shape != (m, 2) or len(yaw) != m or len(deck) != m or len(ids) != m:
+            raise UserError(f"{path}: map arrays disagree in length (descriptors {raw.shape}, "
                             f"features {feats.shape}, positions {pos.shape})")
         known = {d.index for d in self.decks.decks}
         unknown = sorted(set(np.unique(deck).tolist()) - known)
         if unknown:
             raise UserError(f"{path}: map deck index(es) {unknown} are not in the manifest's "
                             "deck table")
-        norms = np.linalg.norm(desc, axis=1, keepdims=True)
-        self.descriptors = np.ascontiguousarray(desc / np.maximum(norms, 1e-12))
-        # panorama queries: each map crop's place descriptor over the manifest's views
-        self.places = None
-        if len(self.view_offsets) > 1:
-            partners = np.asarray(data["view_partners"], np.int64) \
-                if "view_partners" in data.files else None
-            if partners is None or partners.shape != (m, len(self.view_offsets)) or \
-                    partners.min() < -1 or partners.max() >= m:
-                raise UserError(f"{path}: view_partners must be [{m}, "
-                                f"{len(self.view_offsets)}] map rows (or -1) for the "
-                                f"manifest's views {list(self.view_offsets)}; re-export")
-            self.places = np.ascontiguousarray(place_descriptors(desc, partners))
+        if len(self.view_offsets) > 1 and (
+                partners is None or partners.shape != (m, len(self.view_offsets)) or
+                partners.min() < -1 or partners.max() >= m):
+            raise UserError(f"{path}: view_partners must be [{m}, "
+                            f"{len(self.view_offsets)}] map rows (or -1) for the "
+                            f"manifest's views {list(self.view_offsets)}; re-export")
+        self._raw_descriptors = raw
+        self._sims = np.empty(m, np.float32)
+        self._crop_search = None
+        self.descriptors = self.places = None
+        if index_info is None:
+            # exact search, as bundles without an index always did
+            self._crop_search = ExactSearch(self._unit_descriptors(), self._sims)
+            self.descriptors = self._crop_search.matrix
+            if len(self.view_offsets) > 1:
+                self.places = np.ascontiguousarray(place_descriptors(raw, partners))
+                self._place_search = ExactSearch(self.places, self._sims)
+            else:
+                self._place_search = self._crop_search
+        else:
+            self._place_search = self._load_index(index_info, raw, partners)
+            if len(self.view_offsets) == 1:
+                self._crop_search = self._place_search
         # Kept in the file's precision (float16 in exported maps: half the memory of the
         # largest array here); the one retrieved row per frame is widened into stage 2's input.
-        self.features = np.ascontiguousarray(feats)
+        self.features = feats if features_file is not None else np.ascontiguousarray(feats)
         self.positions = pos
         self.positions_norm = self.norm.normalize(pos).astype(np.float32)
         self.yaw = yaw
@@ -259,6 +291,43 @@ class Localizer:
         self._deck_names = {d.index: d.name for d in self.decks.decks}
         # each deck's rows, for the held deck's best reference when the top-K has none
         self._deck_rows = {int(d): np.flatnonzero(deck == d) for d in np.unique(deck)}
+
+    def _unit_descriptors(self) -> np.ndarray:
+        desc = np.asarray(self._raw_descriptors, np.float32)
+        norms = np.linalg.norm(desc, axis=1, keepdims=True)
+        return np.ascontiguousarray(desc / np.maximum(norms, 1e-12))
+
+    def _load_index(self, info: dict, raw: np.ndarray, partners) -> IndexSearch:
+        where = f"bundle {self.bundle.path}: manifest map.index"
+        views = tuple(info.get("view_offsets_deg", ()))
+        if views != self.view_offsets:
+            raise UserError(f"{where} was built for the views {list(views)}, the manifest's "
+                            f"retrieval uses {list(self.view_offsets)}; re-export the bundle")
+        path = self._map_file(info.get("file"))
+        try:
+            index = read_index(path)
+        except RuntimeError as exc:
+            raise UserError(f"{path}: cannot read the map index "
+                            f"({str(exc).splitlines()[0]})") from None
+        dim = raw.shape[1] * len(views)
+        if index.d != dim or index.ntotal != len(raw):
+            raise UserError(f"{path}: the index holds {index.ntotal} rows of {index.d} values, "
+                            f"the map {len(raw)} of {dim}; re-export the bundle")
+        if partners is None:
+            partners = np.arange(len(raw))[:, None]
+        return IndexSearch(index, raw, partners.astype(np.int32), info["shortlist"],
+                           info.get("nprobe"), info.get("ef_search"))
+
+    def _searcher(self, views: int):
+        """The search for a query of `views` crops: the map's own (its index, when it has
+        one), or for one crop on a map of several views, exact search over the crop
+        descriptors, built on the first such frame."""
+        if views > 1:
+            return self._place_search
+        if self._crop_search is None:
+            self.descriptors = self._unit_descriptors()
+            self._crop_search = ExactSearch(self.descriptors, self._sims)
+        return self._crop_search
 
     def _load_deck_exits(self) -> dict | None:
         """The manifest's deck exits ({deck name: [[x, y], ...]}) by deck index; None (no
@@ -273,12 +342,11 @@ class Localizer:
             raise UserError(f"bundle {self.bundle.path}: manifest deck_exits is unusable "
                             f"({exc}); re-export the bundle") from None
 
-    def _best_on_deck(self, deck: int) -> tuple:
+    def _best_on_deck(self, search, deck: int) -> tuple:
         rows = self._deck_rows.get(int(deck))
         if rows is None or not len(rows):
             return None, None
-        row = int(rows[np.argmax(self._sims[rows])])
-        return row, float(self._sims[row])
+        return search.best_in(rows)
 
     def _warm_up(self) -> None:
         """One stage-1 and one stage-2 pass: checks the output sizes against the map, and takes
@@ -286,9 +354,9 @@ class Localizer:
         self._input.fill(0.5)
         desc, feat = self.stage1.run(list(STAGE1_OUTPUTS), {STAGE1_INPUT: self._input[:1]})
         where = f"bundle {self.bundle.path}"
-        if desc.shape != (1, self.descriptors.shape[1]):
+        if desc.shape != (1, self._raw_descriptors.shape[1]):
             raise UserError(f"{where}: stage1 descriptor is {list(desc.shape)}, the map's "
-                            f"descriptors are [M, {self.descriptors.shape[1]}]")
+                            f"descriptors are [M, {self._raw_descriptors.shape[1]}]")
         if feat.shape != (1, self.features.shape[1]):
             raise UserError(f"{where}: stage1 feature is {list(feat.shape)}, the map's "
                             f"features are [M, {self.features.shape[1]}]")
@@ -359,12 +427,42 @@ class Localizer:
         self._stage2_extra = dict(zip(self._stage2_outputs[1:], outs[1:]))
         return outs[0]
 
+    def retrieve(self, desc: np.ndarray):
+        """The map's best `top_k` for stage 1's view descriptors [V, D] (a place when V > 1):
+        (rows, similarities, the search that found them), or None when the descriptors or a
+        similarity are not finite (a NaN ranks anywhere)."""
+        if not np.isfinite(desc).all():
+            return None
+        search = self._searcher(len(desc))
+        if len(desc) > 1:
+            q = query_place(desc)
+        else:
+            q = desc[0].astype(np.float32, copy=False)
+            q = q / max(float(np.linalg.norm(q)), 1e-12)
+        found = search.search(q, self.config.top_k)
+        return None if found is None else (*found, search)
+
+    def stage2_position(self, ref: int, feature: np.ndarray, azimuth: float,
+                        history) -> np.ndarray:
+        """Stage 2's normalized position for the query `feature` against map row `ref` and the
+        track's two frames `history` [(feature, position m, azimuth), ...]."""
+        self._qf[0] = feature
+        self._rf[0, 0] = self.features[ref]
+        self._rp[0, 0] = self.positions_norm[ref]
+        self._az[0, 0] = azimuth
+        self._az[0, 1] = self.yaw[ref]
+        for slot, (h_feat, h_pos, h_az) in zip((1, 2), history):
+            self._rf[0, slot] = h_feat
+            self._rp[0, slot] = self.norm.normalize(h_pos)
+            self._az[0, slot + 1] = h_az
+        return self._run_stage2()[0]
+
     def localize(self, frame) -> Estimate:
         cfg = self.config
         t0 = time.perf_counter()
         crop, azimuth = self.make_query(frame)
         views = [crop]
-        if frame.kind == "pano" and self.places is not None and not cfg.single_view:
+        if frame.kind == "pano" and len(self.view_offsets) > 1 and not cfg.single_view:
             views += self._pano_views(frame.image)
         for n, view in enumerate(views):
             cv2.cvtColor(view, cv2.COLOR_BGR2RGB, dst=self._rgb)
@@ -376,23 +474,19 @@ class Localizer:
                                      {STAGE1_INPUT: self._input[:len(views)]})
         t2 = time.perf_counter()
 
-        if len(views) > 1:      # a place: every view of the panorama
-            np.dot(self.places, query_place(desc), out=self._sims)
-        else:
-            q = desc[0].astype(np.float32, copy=False)
-            np.dot(self.descriptors, q / max(float(np.linalg.norm(q)), 1e-12), out=self._sims)
-        if not (np.isfinite(desc).all() and np.isfinite(feat).all() and
-                np.isfinite(self._sims).all()):
+        found = self.retrieve(desc) if np.isfinite(feat).all() else None
+        if found is None:
             return self._unusable(frame, azimuth, len(views), t0, t1, t2)
-        top, top_sims = top_k(self._sims, cfg.top_k)
+        top, top_sims, search = found
         t3 = time.perf_counter()
 
         # The tracker decides the deck, picks the reference (re-ranked by the track) and hands
         # out the history stage 2 may use (core/tracker.py).
-        top, top_sims = self.tracker.with_held_deck(top, top_sims, self._best_on_deck)
+        top, top_sims = self.tracker.with_held_deck(
+            top, top_sims, lambda deck: self._best_on_deck(search, deck))
         sel = self.tracker.select(top, top_sims)
         deck, switched, ref = sel.deck, sel.deck_switched, sel.ref
-        sim = float(self._sims[ref])
+        sim = float(top_sims[np.flatnonzero(top == ref)[0]])
         # the tracker's lost rule (no reference on the held deck, or another place clearly
         # better, or a weak match); the same rule runs in `proteus-edge eval`
         lost, confidence = self.tracker.lost(sel, top, top_sims)
@@ -405,16 +499,7 @@ class Localizer:
             status = "lost"
         elif sel.history is not None:
             t_s2 = time.perf_counter()
-            self._qf[0] = feat[0]
-            self._rf[0, 0] = self.features[ref]
-            self._rp[0, 0] = self.positions_norm[ref]
-            self._az[0, 0] = azimuth
-            self._az[0, 1] = self.yaw[ref]
-            for slot, (h_feat, h_pos, h_az) in zip((1, 2), sel.history):
-                self._rf[0, slot] = h_feat
-                self._rp[0, slot] = self.norm.normalize(h_pos)
-                self._az[0, slot + 1] = h_az
-            out = self._run_stage2()[0]
+            out = self.stage2_position(ref, feat[0], azimuth, sel.history)
             stage2_ms = (time.perf_counter() - t_s2) * 1e3
             if np.all(np.isfinite(out)):
                 position = self.norm.denormalize(out.astype(np.float64))

@@ -36,12 +36,16 @@ from onnxruntime.transformers.float16 import convert_float_to_float16
 from proteus_edge import __version__
 from proteus_edge.calib.camera import load_calib
 from proteus_edge.calib.shipframe import ShipFrame
-from proteus_edge.core.bundle import pack_bundle, sign_bundle, write_manifest
+from proteus_edge.core.bundle import (MAP_FEATURES_FILE, MAP_INDEX_FILE, pack_bundle,
+                                      sign_bundle, write_manifest)
 from proteus_edge.core.errors import UserError
+from proteus_edge.core.retrieval import build_index, index_layout, write_index
 from proteus_edge.core.ship import XHZ_DECKS, CoordNorm
+from proteus_edge.core.views import place_descriptors
 from proteus_edge.core.xhz import XHZDataset
 from proteus_edge.export import onnx_export as ox
-from proteus_edge.export.onnx_models import OnnxStage1, OnnxStage2Runner, rgb01_batch
+from proteus_edge.export.onnx_models import (OnnxStage1, OnnxStage2Runner,
+                                             encode_views_parallel, rgb01_batch)
 from proteus_edge.export.quantize import QuantSettings, quantize_model, quiet_onnxruntime
 from proteus_edge.export.validate import validate_stage1_onnx
 from proteus_edge.model import metrics
@@ -157,13 +161,25 @@ def export(config: ExportConfig, log=lambda s: None) -> dict:
         write_bundle(c, survey, stage1, stage2, mapq, map_dtype, scores, report)
     out = c.out
     report["bundle_bytes"] = {f.name: f.stat().st_size for f in sorted(out.iterdir())}
-    report["map_bytes_per_1000_crops"] = (out / "map.npz").stat().st_size * 1000 / len(survey.table)
+    report["map_bytes_per_1000_crops"] = sum(
+        (out / f).stat().st_size for f in ("map.npz", MAP_FEATURES_FILE, MAP_INDEX_FILE)
+    ) * 1000 / len(survey.table)
     report["signed"] = c.sign is not None
     if c.tar is not None:
         report["tar"] = str(pack_bundle(out, c.tar))
     times["total_s"] = time.monotonic() - t0
     report["times"] = times
+    report["peak_rss_mb"] = {"export": peak_rss_mb(), "encode_workers": peak_rss_mb(True)}
     return report
+
+
+def peak_rss_mb(workers: bool = False) -> float:
+    """The peak resident memory so far of this process, or of its largest finished child
+    process (the encoding workers); Linux reports ru_maxrss in KiB."""
+    import resource
+
+    who = resource.RUSAGE_CHILDREN if workers else resource.RUSAGE_SELF
+    return resource.getrusage(who).ru_maxrss / 1024
 
 
 # ---------------------------------------------------------------------- 1. models and data
@@ -239,10 +255,11 @@ def quantize_stage1(c: ExportConfig, s: Survey, fp32: Path, work: Path, rng,
 
 # ---------------------------------------------------------------------- 3. the map
 def encode_map(c: ExportConfig, s: Survey, stage1: Path, precision: str) -> Map:
+    """Every survey crop through `stage1`: `c.threads` processes of one ONNX Runtime thread
+    each, over chunks of the crop table."""
     with quiet_onnxruntime():    # an fp16 graph gets constant-folding notes from ORT
-        model = OnnxStage1(stage1, c.threads)
-    desc, feat = model.encode_views(s.ds, s.table.views, s.size[0],
-                                    description=f"map, {precision} stage 1")
+        desc, feat = encode_views_parallel(stage1, s.ds, s.table.views, s.size[0], c.threads,
+                                           description=f"map, {precision} stage 1")
     return Map(desc, feat)
 
 
@@ -356,12 +373,13 @@ def write_bundle(c: ExportConfig, s: Survey, stage1: Path, stage2: Path, mapq: M
     try:
         shutil.copyfile(stage1, stage / "stage1.onnx")
         shutil.copyfile(stage2, stage / "stage2.onnx")
-        _write_map(stage / "map.npz", s, mapq, map_dtype)
+        index = _write_map(stage, s, mapq, map_dtype, report)
         selftest = _write_selftest_frames(stage, s.ds, s.table, s.size[0],
                                           panorama=c.camera is None)
         _write_calib(stage / "calib.yaml", c.camera,
                      ShipFrame(decks=XHZ_DECKS, norm=s.norm).to_dict(), c.mount_yaw)
-        write_manifest(stage, _manifest_fields(c, s, mapq, map_dtype, selftest, scores, report))
+        write_manifest(stage, _manifest_fields(c, s, mapq, map_dtype, selftest, scores, report,
+                                               index))
         if c.sign is not None:
             sign_bundle(stage, c.sign)
     except BaseException:
@@ -377,18 +395,32 @@ def write_bundle(c: ExportConfig, s: Survey, stage1: Path, stage2: Path, mapq: M
         os.replace(stage, c.out)
 
 
-def _write_map(path: Path, s: Survey, m: Map, dtype) -> None:
+def _write_map(stage: Path, s: Survey, m: Map, dtype, report: dict) -> dict:
+    """map.npz, the stage-2 features as an uncompressed .npy (the edge memory-maps it) and the
+    retrieval index over the place descriptors as stored; returns the manifest's map index
+    entry. The index build's time and peak memory go into the report."""
     t = s.table
     source_ids = np.array([f"{v.frame.scene}_{v.frame.frame}/yaw_{v.yaw}" for v in t.views])
-    with open(path, "wb") as fh:
-        np.savez(fh, descriptors=m.desc.astype(dtype), features=m.feat.astype(dtype),
-                 positions=t.xy.astype(np.float32), yaw=t.yaw.astype(np.int16),
+    desc = m.desc.astype(dtype)
+    partners = t.partners(s.views).astype(np.int32)
+    with open(stage / "map.npz", "wb") as fh:
+        np.savez(fh, descriptors=desc, positions=t.xy.astype(np.float32),
+                 yaw=t.yaw.astype(np.int16),
                  deck=np.array([XHZ_DECKS.by_name(d).index for d in t.deck], np.int8),
-                 source_ids=source_ids, view_partners=t.partners(s.views).astype(np.int32))
+                 source_ids=source_ids, view_partners=partners)
+    np.save(stage / MAP_FEATURES_FILE, np.ascontiguousarray(m.feat.astype(dtype)))
+    t0 = time.monotonic()
+    places = place_descriptors(desc, partners)
+    layout = index_layout(*places.shape)
+    write_index(build_index(places, layout), stage / MAP_INDEX_FILE)
+    report["map_index"] = {**layout, "build_s": time.monotonic() - t0,
+                           "bytes": (stage / MAP_INDEX_FILE).stat().st_size,
+                           "peak_rss_mb_after": peak_rss_mb()}
+    return {"file": MAP_INDEX_FILE, **layout, "view_offsets_deg": list(s.views)}
 
 
 def _manifest_fields(c: ExportConfig, s: Survey, m: Map, map_dtype, selftest: list[dict],
-                     scores: dict, report: dict) -> dict:
+                     scores: dict, report: dict, index: dict) -> dict:
     h, w = s.size
     d_dim, f_dim = int(m.desc.shape[1]), int(m.feat.shape[1])
     confidence = c.models / "confidence.json"
@@ -413,7 +445,8 @@ def _manifest_fields(c: ExportConfig, s: Survey, m: Map, map_dtype, selftest: li
         "calibration": {"panorama_mount_yaw_deg": float(c.mount_yaw),
                         "camera": c.camera is not None},
         "map": {"n": len(s.table), "dtype": np.dtype(map_dtype).name,
-                "descriptor_dim": d_dim, "feature_dim": f_dim},
+                "descriptor_dim": d_dim, "feature_dim": f_dim,
+                "features_file": MAP_FEATURES_FILE, "index": index},
         # panorama queries retrieve with these views (proteus_edge.core.views; map.npz
         # view_partners); a perspective camera has one view and uses the crop descriptors
         "retrieval": {"view_offsets_deg": list(s.views)},

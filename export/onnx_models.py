@@ -2,6 +2,8 @@
 the map, calibrating int8 and measuring parity (so the map matches what the edge computes)."""
 from __future__ import annotations
 
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +38,42 @@ class OnnxStage1:
             d, f = self(rgb01_batch(imgs))
             descs.append(d), feats.append(f)
         return np.concatenate(descs), np.concatenate(feats)
+
+
+# the encoding worker's model: one ONNX Runtime session of one thread per process
+_WORKER: dict = {}
+
+
+def _worker_start(path: str, ds, size: int) -> None:
+    _WORKER.update(model=OnnxStage1(Path(path), threads=1), ds=ds, size=size)
+
+
+def _worker_encode(views) -> tuple[np.ndarray, np.ndarray]:
+    from proteus_edge.model.data import load_view
+
+    w = _WORKER
+    descs, feats = [], []
+    for s in range(0, len(views), 16):
+        d, f = w["model"](rgb01_batch([load_view(w["ds"], v, w["size"]) for v in views[s:s + 16]]))
+        descs.append(d), feats.append(f)
+    return np.concatenate(descs), np.concatenate(feats)
+
+
+def encode_views_parallel(path: Path, ds, views, size: int, workers: int, chunk: int = 256,
+                          description: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """Descriptors and features of dataset views over `workers` processes, each with its own
+    one-thread session, in chunks of `chunk` views (rows in the order of `views`). One worker
+    encodes in this process."""
+    if workers <= 1 or len(views) <= chunk:
+        return OnnxStage1(path, threads=max(1, workers)).encode_views(
+            ds, views, size, description=description)
+    chunks = [views[s:s + chunk] for s in range(0, len(views), chunk)]
+    # spawn: the export holds torch, whose threads a forked child must not inherit
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_worker_start, initargs=(str(path), ds, size)) as pool:
+        parts = list(progress(pool.map(_worker_encode, chunks), len(chunks),
+                              description or f"stage 1 ({Path(path).name})"))
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
 class OnnxStage2Runner:

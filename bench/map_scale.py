@@ -175,8 +175,8 @@ def child_build(map_npz: str, factory: str, out: str) -> dict:
         layout["factory"] = factory.format(nlist=nlist)
     if "HNSW" in layout["factory"]:
         layout.pop("nprobe")
-    # product quantization trains on 20k rows at most (its k-means per sub-vector is slow)
-    write_index(build_index(places, layout, max_train=20000 if "PQ" in layout["factory"]
+    # product quantization trains on 5k rows at most (its k-means per sub-vector is slow)
+    write_index(build_index(places, layout, max_train=5000 if "PQ" in layout["factory"]
                             else None), out)
     return {"layout": layout, "build_s": time.perf_counter() - t0,
             "peak_rss_mb": peak_rss_mb(), "bytes": Path(out).stat().st_size}
@@ -222,7 +222,7 @@ def child_run(bundle_dir: str, queries: str, out: str) -> dict:
 
 
 # ------------------------------------------------------------------ the run
-def measure(args) -> dict:
+def measure(args, partial=lambda doc: None) -> dict:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     demo = Path(args.bundle)
@@ -232,6 +232,7 @@ def measure(args) -> dict:
     sigma = noise_scale(src["descriptors"])
     queries = make_queries(src, args.queries, sigma, rng)
     views = json.loads((demo / "manifest.json").read_text())["retrieval"]["view_offsets_deg"]
+    head = _head(args, demo, sigma)
     qpath = work / "queries.npz"
     np.savez(qpath, **queries)
     rows = []
@@ -282,9 +283,14 @@ def measure(args) -> dict:
                                                  / float(np.percentile(exact["cpu"], 50)))
             rows.append(row)
         shutil.rmtree(where)
+        partial(head | {"rows": rows})
+    return head | {"rows": rows}
+
+
+def _head(args, demo, sigma) -> dict:
     return {"command": " ".join(["python", "bench/map_scale.py", *sys.argv[1:]]),
             "cpu": cpu_info(), **git_commit(), "bundle": str(demo), "queries": args.queries,
-            "noise_sigma": sigma, "rows": rows}
+            "noise_sigma": sigma}
 
 
 def print_table(doc: dict) -> None:
@@ -330,7 +336,9 @@ def main(argv=None) -> int:
     unknown = [m for m in args.methods if m not in METHODS]
     if unknown:
         ap.error(f"unknown method(s) {unknown}; choose from {list(METHODS)}")
-    doc = measure(args)
+    # each finished size is written at once, so a long run's figures survive an interruption
+    doc = measure(args, partial=lambda d: write_json(Path(args.json), d)
+                  if args.json not in (None, "-") else None)
     print_table(doc)
     if args.json == "-":
         print(json.dumps(doc, indent=1))

@@ -39,6 +39,7 @@ DEMO_BUNDLE = Path("/work/main/demo-out/bundle")
 SIZES = (7380, 30000, 108000)
 # name -> faiss factory (None: exact search, the map as bundles without an index hold it)
 METHODS = {"exact": None, "ivf-pq": "IVF{nlist},PQ64", "pca-ivf": "default",
+           "pca-ivf-flat": "PCA64,IVF{nlist},Flat", "pca-ivf-sq8": "PCA64,IVF{nlist},SQ8",
            "pca-hnsw": "PCA64,HNSW32,Flat"}
 HISTORY_STEP_M = 0.2
 

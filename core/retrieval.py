@@ -18,7 +18,8 @@ def top_k(sims: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
 # ------------------------------------------------------------------ the map's search
 # A map's place descriptors are unit vectors, so cosine order is L2 order, which a shift (the
 # mean) and a rotation (PCA) keep: the index searches the leading PCA components of the centred
-# descriptors with an inverted file, and a short list is re-ranked exactly. Product quantization
+# descriptors with an inverted file (8-bit scalar codes: a quarter of float32's memory, and the
+# short list's order is exact anyway), and a short list is re-ranked exactly. Product quantization
 # of the full vectors was measured and dropped: the map's rows are too alike for its codes
 # (docs/experiments.md, "A 100k-crop map").
 INDEX_PCA_DIM = 64
@@ -30,7 +31,7 @@ def index_layout(n: int, dim: int) -> dict:
     """The index parameters for `n` rows of `dim` values: about 4·sqrt(n) inverted lists, with
     the 39 training rows per list that k-means asks for."""
     nlist = max(1, min(int(4 * np.sqrt(n)), n // 39))
-    return {"factory": f"PCA{min(INDEX_PCA_DIM, dim)},IVF{nlist},Flat",
+    return {"factory": f"PCA{min(INDEX_PCA_DIM, dim)},IVF{nlist},SQ8",
             "nprobe": min(INDEX_NPROBE, nlist), "shortlist": INDEX_SHORTLIST}
 
 

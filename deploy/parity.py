@@ -70,6 +70,7 @@ def record(localizer, frames, metas, label: str | None = None) -> dict:
     out = []
     map_crops = []
     yaws = sorted({int(y) for y in np.unique(localizer.yaw)})
+    crop_search = localizer._searcher(1)     # exact search over the map's crop descriptors
     spec0 = localizer.spec0
     buf = np.empty((spec0.height, spec0.width, 3), np.uint8)
     for frame, meta in zip(frames, metas):
@@ -93,7 +94,7 @@ def record(localizer, frames, metas, label: str | None = None) -> dict:
             q = d[0] / max(float(np.linalg.norm(d[0])), 1e-12)
             map_crops.append({"image": meta["image"], "yaw": yaw, "descriptor": _vec(d[0]),
                               "input_sha256": hashlib.sha256(x.tobytes()).hexdigest(),
-                              "top1": int(np.argmax(localizer.descriptors @ q))})
+                              "top1": int(crop_search.search(q, 1)[0][0])})
     # as verified when the bundle was loaded
     listed = bundle.manifest["files"]
     files = {name: listed[name]["sha256"] for name in (*MODEL_FILES, *(m["image"] for m in metas))}

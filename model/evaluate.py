@@ -20,6 +20,8 @@ only where they are database crops themselves, so no query image leaks into the 
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 
@@ -168,6 +170,27 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
     yaw-0 crops are the queries ("val" is used to fit the confidence). `views`: the retrieval
     views (None: the models folder's; SINGLE: the boresight crop alone, as `--single-view`).
     `tracker_config`: the closed-loop tracker's rules (None: core/tracker.py's defaults)."""
+    return score_prepared(prepare(data, models_dir, protocol, cache_dir, split, views),
+                          tracker_config)
+
+
+@dataclasses.dataclass
+class Prepared:
+    """A protocol's queries and database with the models that score them: what `evaluate`
+    computes before the walk, so tracker variants can be scored on it one after another."""
+    protocol: str
+    table: object
+    feats: np.ndarray
+    runner: Stage2Runner
+    queries: dict
+    views: tuple
+    calibration: object
+    meta: dict
+
+
+def prepare(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
+            split: str = "test", views=None) -> Prepared:
+    """`evaluate`'s arguments (less the tracker) -> the arrays it scores."""
     if protocol not in PROTOCOLS:
         raise UserError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     if split not in ("test", "val"):
@@ -215,11 +238,19 @@ def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
             "order": np.concatenate([order for _, order in walks]),
             "exits": survey_exits(table)}
         out["runs"] = list(runs)
-    summary, per = score(protocol, table, feats, runner, queries, tracker_config)
-    out |= summary
+    return Prepared(protocol, table, feats, runner, queries, tuple(views),
+                    confidence.load(models_dir), out)
+
+
+def score_prepared(prep: Prepared, tracker_config=None) -> dict:
+    """The report of one prepared protocol walked with `tracker_config`."""
+    protocol, views = prep.protocol, prep.views
+    summary, per = score(protocol, prep.table, prep.feats, prep.runner, prep.queries,
+                         tracker_config)
+    out = dict(prep.meta) | summary
     x = policy.cues(per["sims"], per["r1_xy"], per["hist"], per["est"], per["pinit"],
                     per["wts"])
-    conf_model = policy.confidence_model(confidence.load(models_dir), len(views) > 1)
+    conf_model = policy.confidence_model(prep.calibration, len(views) > 1)
     if conf_model is not None:
         model_conf = policy.predict(conf_model, x)
         # as the device states it: capped where the tracker's deck is in doubt

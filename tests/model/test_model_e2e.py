@@ -262,3 +262,31 @@ def test_spatial_grid_0_trains_the_papers_feature(trained, capsys):
     assert cli(["train", "--data", str(data), "--out", str(out / "M_paper"), "--stage", "2",
                 "--spatial-grid", "2", "--epochs", "1", "--cache", str(cache)]) == 2
     assert "has spatial grid 0, and --stage 2 keeps it" in capsys.readouterr().err
+
+
+def test_tracker_variants_bench_scores_as_eval_does(trained, tmp_path):
+    """bench/tracker_variants.py prepares each protocol once and walks every variant: its
+    default row is what `evaluate` reports, and a variant is walked with its own rules."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from proteus_edge.model.evaluate import evaluate
+
+    bench = Path(__file__).resolve().parents[2] / "bench" / "tracker_variants.py"
+    data, M, cache, _ = trained
+    out = tmp_path / "variants.json"
+    run = subprocess.run([sys.executable, str(bench), "--data",
+                          str(data), "--models", str(M), "--cache", str(cache), "--variants",
+                          'lost_all={"min_similarity": 1.5}', "--json", str(out)],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    rows = {(r["variant"], r["protocol"]): r for r in json.loads(out.read_text())["rows"]}
+    assert set(rows) == {(v, p) for v in ("default", "lost_all")
+                         for p in ("closed-loop", "separate-run")}
+    ref = evaluate(data, M, "closed-loop", cache, split="val")
+    assert rows["default", "closed-loop"]["deck_right_pct"] == ref["deck_right"]
+    assert rows["default", "closed-loop"]["stage2_mean_m"] == \
+        ref["mean_over_decks"]["stage2_mean"]
+    # every frame lost: stage 2 never runs, so nothing goes out "ok"
+    assert rows["lost_all", "separate-run"]["ok_share"] in (0.0, None)

@@ -331,7 +331,7 @@ def pretrained_head_module(tra_model, pre_model, p: float, whitening: "Whitening
 
 
 def int8_main(argv=None) -> int:
-    """`--int8 P [--whiten D --shrink S]`: the pretrained-head variant exported and quantized
+    """`--int8 P [--whiten D --shrink S] [--float-head]`: the pretrained-head variant exported and quantized
     as export/main.py quantizes stage 1 (256 train crops, the same settings), scored on the
     real sets (int8 and fp32 ONNX) and, with --vessel-r1, on the demo vessel (int8)."""
     ap = argparse.ArgumentParser()
@@ -345,6 +345,9 @@ def int8_main(argv=None) -> int:
     ap.add_argument("--model-cache", type=Path, default=Path(".cache/model"))
     ap.add_argument("--work", type=Path, required=True, help="folder for the ONNX files")
     ap.add_argument("--vessel-r1", action="store_true")
+    ap.add_argument("--float-head", action="store_true",
+                    help="keep the pretrained head's 1x1 conv in float (the rest int8)")
+    ap.add_argument("--method", default=None, help="calibration method (default: export's)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 
@@ -381,9 +384,12 @@ def int8_main(argv=None) -> int:
                                                    replace=False))
     calib = rgb01_batch([load_view(ds, table.views[r], size) for r in rows])
     prepared = ox.prepare_for_quantization(fp32, args.work / "stage1.prep.onnx")
-    int8 = quantize_model(prepared, args.work / "stage1.int8.onnx", calib, QuantSettings(),
+    settings = QuantSettings(exclude=("/head/",) if args.float_head else (),
+                             method=args.method or QuantSettings.method)
+    int8 = quantize_model(prepared, args.work / "stage1.int8.onnx", calib, settings,
                           description="int8 calibration, 256 train crops")
-    out = {"p": args.int8, "whiten": args.whiten, "shrink": args.shrink, "rows": {}}
+    out = {"p": args.int8, "whiten": args.whiten, "shrink": args.shrink,
+           "float_head": args.float_head, "method": settings.method, "rows": {}}
     for label, path in (("int8", int8), ("fp32 onnx", fp32)):
         model = onnx_describer(path, threads=2)
         res = {}

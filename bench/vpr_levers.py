@@ -3,6 +3,7 @@ real sets (bench/real_vpr.py's protocols, scored by core/vpr.py) and on the demo
 (`eval --protocol xhz`'s stage-1 R@1, both views, test split, scored by model/evaluate.py).
 
     python bench/vpr_levers.py [--json PATH]
+    python bench/vpr_levers.py --int8 P --work DIR [--vessel-r1]   (one variant as int8)
 
 Both models share the frozen part (stem and blocks; `trainable_blocks` 0), so the frozen pass
 runs once per image: the vessel's comes from the training cache (--model-cache), the real
@@ -16,7 +17,9 @@ images' through the same frozen ONNX; each variant is a head on those activation
 - `GeM p=...`: other pooling exponents, and several concatenated (multi-p);
 - `R-GeM`: GeM over the whole map plus its 2x2 and 3x3 regions (unit vectors summed,
   R-MAC style), a multi-scale pooling on one backbone pass.
-Nothing is fitted on the real images: they are only described and scored."""
+`--int8 P` exports the ImageNet-head GeM-p variant as a stage-1 graph (the fine-tuned feature
+kept) and quantizes it as export does. Nothing is fitted on the real images: they are only
+described and scored."""
 from __future__ import annotations
 
 import argparse
@@ -194,7 +197,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model-cache", type=Path, default=Path(".cache/model"))
     ap.add_argument("--acts-cache", type=Path, default=None,
                     help="keep the real images' frozen activations here (outside the repository)")
-    ap.add_argument("--only", nargs="*", help="run the variants whose names hold one of these strings (default: all)")
+    ap.add_argument("--only", nargs="*",
+                    help="run the variants whose names hold one of these strings (default: all)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 
@@ -312,8 +316,9 @@ def pretrained_head_module(tra_model, pre_model, p: float, whitening: "Whitening
             self.head = nn.Sequential(pre_model.backbone.net.conv_head, pre_model.backbone.net.bn2)
             self.p = float(p)
             w = whitening
-            self.register_buffer("w_mean", torch.tensor(w.mean if w else np.zeros(1), dtype=torch.float32))
-            self.register_buffer("w_proj", torch.tensor(w.p if w else np.zeros((1, 1)), dtype=torch.float32))
+            mean, proj = (w.mean, w.p) if w else (np.zeros(1), np.zeros((1, 1)))
+            self.register_buffer("w_mean", torch.tensor(mean, dtype=torch.float32))
+            self.register_buffer("w_proj", torch.tensor(proj, dtype=torch.float32))
             self.whiten = w is not None
 
         def forward(self, image):
@@ -331,9 +336,10 @@ def pretrained_head_module(tra_model, pre_model, p: float, whitening: "Whitening
 
 
 def int8_main(argv=None) -> int:
-    """`--int8 P [--whiten D --shrink S] [--float-head]`: the pretrained-head variant exported and quantized
-    as export/main.py quantizes stage 1 (256 train crops, the same settings), scored on the
-    real sets (int8 and fp32 ONNX) and, with --vessel-r1, on the demo vessel (int8)."""
+    """`--int8 P [--whiten D --shrink S] [--float-head] [--method M]`: the pretrained-head
+    variant exported and quantized as export/main.py quantizes stage 1 (256 train crops, its
+    settings), scored on the real sets (int8 and fp32 ONNX) and, with --vessel-r1, on the demo
+    vessel (int8)."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--int8", type=float, required=True, help="GeM exponent (inf: max)")
     ap.add_argument("--whiten", type=int, default=0)

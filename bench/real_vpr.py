@@ -17,22 +17,16 @@ a message saying so. Nothing is trained or fitted on the real images."""
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from proteus_edge.core.report import cpu_info, git_commit, write_json
+
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = REPO.parent / "shared" / "data"
-
-
-def _load(name: str, path: Path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def real_sets(root: Path) -> list[tuple[str, Path, dict]]:
@@ -150,8 +144,7 @@ def main(argv=None) -> int:
         print(f"real_vpr: skipped: no real set (a folder with gt.json protocols) under "
               f"{args.data_root}")
         return 0
-    vessels = _load("bench_vessels", REPO / "bench" / "vessels.py")
-    cpu, commit = vessels.cpu_info(), vessels.git_commit()
+    cpu, commit = cpu_info(), git_commit()
     print(f"CPU {cpu['model']} ({cpu['cores']} cores); commit {commit['commit'] or 'unknown'}"
           f"{' (with uncommitted changes)' if commit['dirty'] else ''}", flush=True)
     rows, skipped = describers(args)
@@ -167,9 +160,7 @@ def main(argv=None) -> int:
         print(table_markdown(r))
     summary = {"sets": results, "skipped": skipped, "cpu": cpu, **commit,
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(args.json, summary)
     return 0
 
 

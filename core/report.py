@@ -40,6 +40,20 @@ def write_json(path: str | os.PathLike | None, data: dict) -> None:
     os.replace(tmp, path)
 
 
+def read_json(path: str | os.PathLike, what: str) -> Any:
+    """A JSON file's content; a missing or unreadable file is a one-line UserError naming
+    `what` it should have been."""
+    from proteus_edge.core.errors import UserError
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UserError(f"{what} {path} does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{what} {path} is not readable JSON ({exc})") from None
+
+
 class ProgressBar:
     """A rich progress bar on stderr, the one every command shows:
 
@@ -113,7 +127,8 @@ def cpu_info(path: Path = Path("/proc/cpuinfo")) -> dict:
     try:
         for line in Path(path).read_text().splitlines():
             key, _, val = (part.strip() for part in line.partition(":"))
-            if key == "model name" and model is None:
+            # x86 names the CPU "model name"; ARM kernels "Model" or "Hardware"
+            if key in ("model name", "Model", "Hardware") and model is None:
                 model = val
             elif key in ("flags", "Features") and flags is None:
                 flags = set(val.split())

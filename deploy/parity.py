@@ -18,7 +18,6 @@ going into the selftest report, which `proteus-edge bundle add-parity` records i
 from __future__ import annotations
 
 import hashlib
-import json
 import platform
 import time
 from pathlib import Path
@@ -30,6 +29,7 @@ import onnxruntime as ort
 from proteus_edge.calib.equirect import CropSpec
 from proteus_edge.core.bundle import STAGE1_INPUT, STAGE1_OUTPUTS
 from proteus_edge.core.errors import UserError
+from proteus_edge.core.report import cpu_info, read_json
 
 RECORD_FORMAT = "proteus-edge-parity/1"
 MIN_COSINE = 0.999
@@ -38,22 +38,9 @@ MAX_POSITION_DIFF_M = 0.01
 MODEL_FILES = ("stage1.onnx", "stage2.onnx", "map.npz")
 
 
-def _cpu() -> str | None:
-    """The CPU's name as /proc/cpuinfo gives it (x86 "model name", ARM "Model"/"Hardware")."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return None
-    for key in ("model name", "Model", "Hardware"):
-        for line in text.splitlines():
-            if line.split(":")[0].strip() == key:
-                return line.split(":", 1)[1].strip()
-    return None
-
-
 def platform_info(label: str | None = None) -> dict:
     return {"machine": platform.machine(), "system": platform.system(),
-            "python": platform.python_version(), "cpu": _cpu(), "label": label,
+            "python": platform.python_version(), "cpu": cpu_info()["model"], "label": label,
             "numpy": np.__version__, "onnxruntime": ort.__version__, "opencv": cv2.__version__}
 
 
@@ -106,12 +93,7 @@ def record(localizer, frames, metas, label: str | None = None) -> dict:
 def read_record(path: Path) -> dict:
     """A record written by `selftest --parity-record`."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise UserError(f"parity record {path} does not exist") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise UserError(f"parity record {path} is not readable JSON ({exc})") from None
+    doc = read_json(path, "parity record")
     if not isinstance(doc, dict) or doc.get("format") != RECORD_FORMAT:
         raise UserError(f"{path} is not a parity record (format {RECORD_FORMAT}; write one "
                         f"with `proteus-edge selftest --bundle B --parity-record FILE`)")

@@ -159,18 +159,12 @@ def run_info(args) -> int:
 
 
 def run_add_parity(args) -> int:
-    import json
-
     from proteus_edge.core.bundle import add_platform_parity, load_bundle
+    from proteus_edge.core.report import read_json
 
     comparisons = []
     for path in args.reports:
-        try:
-            doc = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise UserError(f"report {path} does not exist") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise UserError(f"report {path} is not readable JSON ({exc})") from None
+        doc = read_json(path, "report")
         if not isinstance(doc, dict) or not isinstance(doc.get("parity"), dict):
             raise UserError(f"{path} holds no parity comparison (write it with `proteus-edge "
                             f"selftest --bundle B --parity RECORD --json {path}`)")

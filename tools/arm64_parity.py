@@ -27,7 +27,6 @@ import hashlib
 import importlib.util
 import json
 import os
-import platform
 import resource
 import shutil
 import subprocess
@@ -110,10 +109,9 @@ def qemu_version() -> str:
 
 
 def host_cpu() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
+    from proteus_edge.core.report import cpu_info
+
+    return cpu_info()["model"]
 
 
 def run(bundle: Path, out: Path, key: Path | None, cpus: list[str], root: Path = ROOT) -> dict:

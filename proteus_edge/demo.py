@@ -12,6 +12,7 @@ code change re-runs what it affects.
 """
 from __future__ import annotations
 
+import ast
 import hashlib
 import importlib.util
 import json
@@ -75,7 +76,7 @@ class Steps:
         stamp = (stamp_dir or self.out) / f".stamp-{name}.json"
         key = {"cmd": cmd[2:]}
         if code:
-            key["code"] = code_fingerprint([package_dir(part) for part in code])
+            key["code"] = code_fingerprint(code)
         # A step without outputs to reuse (flash, the edge runs) always runs.
         if outputs and all(p.exists() for p in outputs) and stamp.is_file() \
                 and json.loads(stamp.read_text()) == key:
@@ -93,34 +94,73 @@ class Steps:
         stamp.write_text(json.dumps(key))
 
 
-# The code each cached step runs (folders of the installed package, or a trunk module by file
-# name): a change to it re-runs the step, so cached results do not outlive the code that made
-# them. The rest of the thin trunk (proteus_edge/: CLI, XHZ reader) is left out, so a change
-# there re-runs nothing. Training walks the device's tracker (core/tracker.py: rollouts,
-# closed-loop epoch selection), so it depends on edge/ too; views.py is the retrieval's place
-# descriptor, shared by training, eval, export and the edge.
-STEP_CODE = {"sim": ("sim", "calib", "core"), "train": ("model", "edge", "calib", "core"),
-             "eval": ("model", "edge", "calib", "core"),
-             "export": ("export", "model", "edge", "calib", "core")}
+# The module of each cached step's subcommand (its options and defaults). Its fingerprint covers
+# that module and every project module it imports, directly or not: cached results do not outlive
+# the code that made them, and a change the step never imports (the edge runtime, for a vessel's
+# render) re-runs nothing. Training walks the device's tracker (core/tracker.py: rollouts,
+# closed-loop epoch selection), so a tracker change re-trains.
+STEP_CODE = {"sim": ("proteus_edge.sim.cli",), "train": ("proteus_edge.model.cli",),
+             "eval": ("proteus_edge.model.cli",), "export": ("proteus_edge.export.cli",)}
 
 
-def package_dir(part: str) -> Path:
-    """The folder of `proteus_edge.<part>`, found without importing it."""
-    spec = importlib.util.find_spec(f"proteus_edge.{part}")
-    if spec is None or not spec.submodule_search_locations:
-        raise UserError(f"proteus_edge.{part} is not installed (run `make venv`)")
-    return Path(next(iter(spec.submodule_search_locations)))
+def module_path(name: str) -> Path | None:
+    """The source file of module `name` (a package's __init__.py), found without importing
+    it or its package; None when `name` is not a module (a class, a function, another
+    distribution's module)."""
+    parts = name.split(".")
+    if not all(part.isidentifier() for part in parts):
+        return None
+    try:
+        spec = importlib.util.find_spec(".".join(parts[:2]))
+    except (ImportError, ValueError):
+        return None
+    if spec is None or spec.origin is None:
+        return None
+    if not spec.submodule_search_locations:             # a plain module
+        return Path(spec.origin) if len(parts) <= 2 else None
+    base = Path(next(iter(spec.submodule_search_locations))).joinpath(*parts[2:])
+    for path in (base / "__init__.py", base.with_suffix(".py")):
+        if path.is_file():
+            return path
+    return None
 
 
-def code_fingerprint(folders) -> str:
-    """sha256 over the Python sources under `folders` (names and bytes; a file counts as
-    itself), 16 hex digits."""
+def import_closure(entries, root: str = "proteus_edge") -> dict[str, Path]:
+    """{module: source file} of the `entries` and every module of package `root` they import:
+    import statements anywhere in a module (a lazy one inside a function counts), the packages
+    above each module, and module names in string constants (registries import by name)."""
+    found: dict[str, Path] = {}
+    todo = list(entries)
+    while todo:
+        name = todo.pop()
+        if name in found or not (name == root or name.startswith(root + ".")):
+            continue
+        path = module_path(name)
+        if path is None:
+            continue
+        found[name] = path
+        parts = name.split(".")
+        todo += [".".join(parts[:i]) for i in range(1, len(parts))]
+        package = parts if path.name == "__init__.py" else parts[:-1]
+        for node in ast.walk(ast.parse(path.read_bytes(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                todo += [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = package[:len(package) - node.level + 1] if node.level else []
+                module = ".".join(base + ([node.module] if node.module else []))
+                todo += [module] + [f"{module}.{alias.name}" for alias in node.names]
+            elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+                todo.append(node.value)
+    return found
+
+
+def code_fingerprint(entries, root: str = "proteus_edge") -> str:
+    """sha256 over the sources of the `entries` modules' import closure (module names and
+    bytes), 16 hex digits."""
     h = hashlib.sha256()
-    for folder in map(Path, folders):
-        for path in ([folder] if folder.is_file() else sorted(folder.rglob("*.py"))):
-            rel = path.name if folder.is_file() else path.relative_to(folder).as_posix()
-            h.update(rel.encode() + b"\0")
-            h.update(path.read_bytes())
+    for name, path in sorted(import_closure(entries, root).items()):
+        h.update(name.encode() + b"\0")
+        h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 

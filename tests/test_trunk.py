@@ -101,29 +101,42 @@ def test_demo_steps_rerun_when_their_code_changes(tmp_path, monkeypatch):
 
     src = tmp_path / "pkg"
     (src / "sub").mkdir(parents=True)
-    (src / "a.py").write_text("x = 1\n")
-    (src / "sub" / "b.py").write_text("y = 2\n")
-    (src / "notes.txt").write_text("not code")
-    before = demo.code_fingerprint([src])
-    (src / "notes.txt").write_text("changed, still not code")
-    assert demo.code_fingerprint([src]) == before
-    (src / "sub" / "b.py").write_text("y = 3\n")
-    assert demo.code_fingerprint([src]) != before
-    # a trunk module named by its file counts as itself
-    one = demo.code_fingerprint([src / "a.py"])
-    (src / "a.py").write_text("x = 5\n")
-    assert demo.code_fingerprint([src / "a.py"]) != one
-    (src / "a.py").write_text("x = 1\n")
-    assert all(demo.package_dir(p).exists() for code in demo.STEP_CODE.values() for p in code)
+    for name, text in {"__init__.py": "", "sub/__init__.py": "",
+                       "a.py": "from pkg.sub import b\n\ndef f():\n    from . import c\n",
+                       "sub/b.py": "NAMES = ['pkg.d']\n", "c.py": "x = 1\n", "d.py": "y = 1\n",
+                       "e.py": "z = 1\n", "notes.txt": "not code"}.items():
+        (src / name).write_text(text)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    # a.py, b by name, c by a lazy relative import, d by a string, and the packages above them
+    assert set(demo.import_closure(["pkg.a"], root="pkg")) == \
+        {"pkg", "pkg.a", "pkg.sub", "pkg.sub.b", "pkg.c", "pkg.d"}
+    before = demo.code_fingerprint(["pkg.a"], root="pkg")
+    for name in ("notes.txt", "e.py"):                     # not imported: nothing re-runs
+        (src / name).write_text("changed = True\n")
+        assert demo.code_fingerprint(["pkg.a"], root="pkg") == before
+    for name in ("sub/b.py", "c.py", "d.py"):
+        text = (src / name).read_text()
+        (src / name).write_text(text + "changed = True\n")
+        assert demo.code_fingerprint(["pkg.a"], root="pkg") != before
+        (src / name).write_text(text)
+
+    # the real steps: a render does not depend on training or the edge runtime, training
+    # depends on the tracker it walks, none on the edge runtime
+    closure = {step: set(demo.import_closure(entries)) for step, entries in demo.STEP_CODE.items()}
+    assert "proteus_edge.core.tracker" in closure["train"]
+    assert not any(m.startswith(("proteus_edge.model", "proteus_edge.core.tracker"))
+                   for m in closure["sim"])
+    assert not any(m.startswith("proteus_edge.edge") for c in closure.values() for m in c)
 
     # a step is skipped while its command and its code stay the same, and re-runs after
-    monkeypatch.setattr(demo, "package_dir", lambda part: src)
     steps = demo.Steps(tmp_path / "out")
     out = tmp_path / "result.txt"
     cmd = [sys.executable, "-c", f"open({str(out)!r}, 'a').write('run\\n')"]
+    fingerprint = demo.code_fingerprint
+    monkeypatch.setattr(demo, "code_fingerprint", lambda code: fingerprint(code, root="pkg"))
     for _ in range(2):
-        steps.run("step", cmd, [out], code=("pkg",))
+        steps.run("step", cmd, [out], code=("pkg.a",))
     assert out.read_text() == "run\n" and steps.skipped == ["step"]
-    (src / "a.py").write_text("x = 2\n")
-    steps.run("step", cmd, [out], code=("pkg",))
+    (src / "c.py").write_text("x = 2\n")
+    steps.run("step", cmd, [out], code=("pkg.a",))
     assert out.read_text() == "run\nrun\n"

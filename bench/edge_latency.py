@@ -189,7 +189,8 @@ CONFIG is `key=value,...` over the defaults (an empty string or `default`: all d
   threads=N                ONNX Runtime intra-op threads (default: --threads)
   views=all|single         retrieve with the bundle's panorama views, or the boresight alone
   exact_int8=auto|on|off   ONNX Runtime's exact int8 kernels: auto asks for them on x86 CPUs
-                           without VNNI (core/ort_session.py); on/off forces them
+                           without VNNI unless the bundle's weights are 7-bit
+                           (core/ort_session.py); on/off forces them
 e.g.  --compare threads=1 threads=2
       --compare exact_int8=on exact_int8=off
       --compare bundle=demo-out/bundle bundle=fp32-bundle"""

@@ -9,7 +9,9 @@ tiny preset's int8 export lost 12 points of R@1. Two guards, so a bundle compute
 numbers on every CPU:
 - export quantizes weights to 7 bits (export/quantize.py), so no pair can saturate;
 - here, `session.x64quantprecision` = 1 makes ONNX Runtime use its exact kernels on such CPUs,
-  for any model (an 8-bit-weight bundle, a user's own int8 stage 1)."""
+  for any model (an 8-bit-weight bundle, a user's own int8 stage 1), but not for a bundle whose
+  manifest says its weights are 7-bit (`exact_int8_for`): there the fast kernel is exact too,
+  and the exact one only slower."""
 from __future__ import annotations
 
 import platform
@@ -33,6 +35,18 @@ def int8_pairs_saturate(cpuinfo: Path = Path("/proc/cpuinfo"), machine: str | No
         if line.startswith("flags"):
             return not set(line.partition(":")[2].split()) & VNNI_FLAGS
     return False
+
+
+def exact_int8_for(quantization: dict | None, forced: bool | None = None) -> bool | None:
+    """The `exact_int8` choice for a bundle: `forced` when given; False when the manifest's
+    `quantization` records 7-bit weights (`reduce_range`, both models; a 7-bit weight times a
+    u8 activation, paired, stays below 2**15, so the fast kernel cannot saturate); else None,
+    by the CPU."""
+    if forced is not None:
+        return forced
+    if isinstance(quantization, dict) and quantization.get("reduce_range") is True:
+        return False
+    return None
 
 
 def session_options(threads: int = 1, exact_int8: bool | None = None):

@@ -46,7 +46,7 @@ from proteus_edge.core.retrieval import ExactSearch, IndexSearch, read_index
 from proteus_edge.core import scene
 from proteus_edge.core.tracker import Tracker, TrackerConfig
 from proteus_edge.core.errors import UserError
-from proteus_edge.core.ort_session import session_options
+from proteus_edge.core.ort_session import exact_int8_for, session_options
 from proteus_edge.core.views import SINGLE, check_offsets, place_descriptors, query_place
 
 log = logging.getLogger("proteus_edge.edge.localizer")
@@ -90,8 +90,9 @@ class LocalizerConfig:
     # stage-1 pass per frame instead of one per view, for a board that cannot afford the views
     # (the models were trained with them, so expect the single-crop figures or worse)
     single_view: bool = False
-    # ONNX Runtime's exact int8 kernels: None asks for them on CPUs whose fast kernel saturates
-    # (core/ort_session.py); True/False forces them, to measure what they cost
+    # ONNX Runtime's exact int8 kernels: None asks for them on CPUs whose fast kernel saturates,
+    # unless the bundle's weights are 7-bit (core/ort_session.py); True/False forces them, to
+    # measure what they cost
     exact_int8: bool | None = None
 
     def tracker(self) -> TrackerConfig:
@@ -141,7 +142,8 @@ class Localizer:
 
         # --- ONNX Runtime sessions (one thread by default: the edge's one core)
         self.threads = max(1, int(threads))
-        opts = session_options(self.threads, self.config.exact_int8)
+        self.exact_int8 = exact_int8_for(m.get("quantization"), self.config.exact_int8)
+        opts = session_options(self.threads, self.exact_int8)
         try:
             self.stage1 = ort.InferenceSession(str(bundle.file("stage1.onnx")), opts,
                                                providers=["CPUExecutionProvider"])

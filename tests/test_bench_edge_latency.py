@@ -89,6 +89,30 @@ def test_the_exact_int8_knob_reaches_the_sessions(scene):
     assert entries == {"on": "1", "off": None}
 
 
+
+def test_auto_runs_a_7_bit_bundle_on_the_fast_kernel_even_where_8_bit_saturates(
+        scene, tmp_path, monkeypatch):
+    import shutil
+
+    import proteus_edge.core.ort_session as ort_session
+
+    monkeypatch.setattr(ort_session, "int8_pairs_saturate", lambda: True)   # an AVX2-only CPU
+    _, bundle = scene
+    seven_bit = tmp_path / "bundle-7bit"
+    shutil.copytree(bundle, seven_bit)
+    manifest = json.loads((seven_bit / "manifest.json").read_text())
+    manifest["quantization"] = {"method": "percentile", "per_channel": True, "reduce_range": True}
+    (seven_bit / "manifest.json").write_text(json.dumps(manifest))
+    entries = {}
+    for name, path in (("unrecorded", bundle), ("7-bit", seven_bit)):
+        loc = bench._localizer({**DEFAULTS, "bundle": str(path), "exact_int8": "auto"})
+        try:
+            entries[name] = loc.stage1.get_session_options().get_session_config_entry(
+                "session.x64quantprecision")
+        except RuntimeError:        # ONNX Runtime: no such entry
+            entries[name] = None
+    assert entries == {"unrecorded": "1", "7-bit": None}
+
 def test_compare_measures_both_configs_on_the_same_frames(scene, tmp_path, capsys):
     rec, bundle = scene
     out = tmp_path / "compare.json"

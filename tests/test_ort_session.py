@@ -8,7 +8,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from proteus_edge.core.ort_session import int8_pairs_saturate, session_options
+from proteus_edge.core.ort_session import exact_int8_for, int8_pairs_saturate, session_options
 
 
 def matmul_integer(weights: np.ndarray) -> bytes:
@@ -81,3 +81,14 @@ def test_session_options_set_the_exact_kernels_only_where_they_are_needed(monkey
     monkeypatch.setattr(mod, "int8_pairs_saturate", lambda: False)
     with pytest.raises(RuntimeError, match="x64quantprecision"):   # ORT: no such entry
         mod.session_options(3).get_session_config_entry("session.x64quantprecision")
+
+
+def test_a_bundle_with_7_bit_weights_runs_the_fast_kernel_on_any_cpu():
+    # export's default (reduce_range): the fast kernel cannot saturate, so nothing asks for
+    # the slower exact one; an 8-bit or unrecorded bundle is left to the CPU; forcing wins
+    assert exact_int8_for({"reduce_range": True, "method": "percentile"}) is False
+    assert exact_int8_for({"reduce_range": False}) is None
+    assert exact_int8_for(None) is None and exact_int8_for({}) is None
+    assert exact_int8_for({"reduce_range": True}, forced=True) is True
+    assert exact_int8_for(None, forced=False) is False
+

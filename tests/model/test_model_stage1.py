@@ -11,7 +11,7 @@ import torch
 
 from proteus_edge.calib.equirect import CropSpec, crop
 from proteus_edge.core.errors import UserError
-from proteus_edge.model.backbones import lite0_weights_path
+from proteus_edge.model.backbones import load_lite0_state, lite0_weights_path
 from proteus_edge.model.crops_torch import augment, crop_batch
 from proteus_edge.model.encode import SplitStage1
 from proteus_edge.model.stage1 import Stage1Model, grid_pool, load_stage1, save_stage1
@@ -23,13 +23,23 @@ def lite0():
 
 
 def test_lite0_weights_are_the_package_file_in_order(lite0):
-    state = torch.load(lite0_weights_path(), map_location="cpu", weights_only=True)
+    state = load_lite0_state()
     ours = lite0.backbone.net.state_dict()
     src = [(k, v) for k, v in state.items() if not k.startswith("_fc.")]
     assert len(src) == len(ours)
     for (sk, sv), (ok, ov) in zip(src, ours.items()):
         assert sv.shape == ov.shape, (sk, ok)
         assert torch.equal(sv, ov), (sk, ok)
+
+
+def test_lite0_weights_of_other_bytes_are_not_unpickled(tmp_path):
+    # the package's legacy-format file is unpickled in full, so only its known bytes are
+    other = tmp_path / "efficientnet-lite0-57934424.pth"
+    data = bytearray(lite0_weights_path().read_bytes())
+    data[-1] ^= 1
+    other.write_bytes(bytes(data))
+    with pytest.raises(UserError, match="not the EfficientNet-Lite0 weights file.*reinstall"):
+        load_lite0_state(other)
 
 
 def test_lite0_classifies_a_real_photo():
@@ -42,7 +52,7 @@ def test_lite0_classifies_a_real_photo():
     img = cv2.imread(cbook.get_sample_data("grace_hopper.jpg", asfileobj=False))[:, :, ::-1]
     x = torch.from_numpy(cv2.resize(img, (224, 224)).copy()).permute(2, 0, 1)[None].float() / 255
     net = timm.create_model("efficientnet_lite0").eval()
-    load_in_order(net, torch.load(lite0_weights_path(), map_location="cpu", weights_only=True), "pkg")
+    load_in_order(net, load_lite0_state(), "pkg")
     with torch.no_grad():
         probs = net((x - 0.5) / 0.5).softmax(-1)[0]
         flipped = net((x.flip(-1) - 0.5) / 0.5).softmax(-1)[0]

@@ -315,7 +315,8 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", default=None)
     ap.add_argument("--source", default=None)
-    ap.add_argument("--frames", type=int, default=120, help="frames of the synthetic recording")
+    # 600 frames at 10 Hz: 60 s and ~300 frames in the 5 Hz pass, so its p99 is not one frame's
+    ap.add_argument("--frames", type=int, default=600, help="frames of the synthetic recording")
     ap.add_argument("--map-size", type=int, default=6000, help="stand-in map references")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)

@@ -9,7 +9,11 @@ arrays of frames) run this same code, so the eval's figures are the device's:
 - the model for a frame: the top level for estimates retrieved with several panorama views,
   the "single_view" entry for the boresight crop alone (`confidence_model`);
 - the deck-doubt rule (core/tracker.py): while the deck is in doubt the confidence is capped
-  (`stated_confidence`) and the frame is never "ok" (`sent_as_ok`).
+  (`stated_confidence`) and the frame is never "ok" (`sent_as_ok`);
+- the views' agreement (`views_agree`): a panorama is retrieved by its views together, and a
+  track one door module off can be retrieved that way too, while the view behind, searched on
+  its own, still finds the place it is at. A frame is "ok" only where every further view's own
+  best map crop lies on the reference's deck within `VIEWS_AGREE_M` of it.
 """
 from __future__ import annotations
 
@@ -17,6 +21,9 @@ import numpy as np
 
 FEATURES = ("sim_top1", "margin", "log_r1_hist_dist", "log_est_pinit_dist", "w_max")
 OK_CONFIDENCE = 0.2     # stage 2 ran but the confidence is below this: sent as "coarse"
+# A further view's own best crop farther than this from the reference: not "ok". Chosen on the
+# development vessels (docs/experiments.md, "Is ok within 1 m?").
+VIEWS_AGREE_M = 0.5
 
 
 def cues(sims: np.ndarray, r1_xy, hist_xy, est_xy, pinit_xy, weights) -> np.ndarray:
@@ -52,9 +59,20 @@ def stated_confidence(confidence, deck_doubt, cap: float):
     return np.where(deck_doubt, np.minimum(confidence, cap), confidence)
 
 
-def sent_as_ok(consistent, deck_doubt, confidence, ok_confidence: float):
+def views_agree(view_xy, view_deck, ref_xy, ref_deck, radius_m: float = VIEWS_AGREE_M):
+    """Whether every further view's own best map crop (positions `view_xy` [..., V-1, 2], decks
+    `view_deck` [..., V-1]) lies on the reference's deck `ref_deck` [...] within `radius_m` of
+    the reference's position `ref_xy` [..., 2]. One frame or arrays of frames."""
+    d = np.linalg.norm(np.asarray(view_xy, np.float64) -
+                       np.asarray(ref_xy, np.float64)[..., None, :], axis=-1)
+    same_deck = np.asarray(view_deck) == np.asarray(ref_deck)[..., None]
+    return np.all((d <= radius_m) & same_deck, axis=-1)
+
+
+def sent_as_ok(consistent, deck_doubt, confidence, ok_confidence: float, agree=True):
     """The "ok" status of a frame whose stage 2 ran: the track agrees with the reference, the
-    deck is not in doubt, whatever the model says otherwise, and the confidence reaches
+    deck is not in doubt, the views agree (`views_agree`; True for a single crop, which has no
+    further view), whatever the model says otherwise, and the confidence reaches
     `ok_confidence`. Scalars or arrays."""
-    return np.logical_and(np.logical_and(consistent, np.logical_not(deck_doubt)),
-                          np.asarray(confidence) >= ok_confidence)
+    ok = np.logical_and(consistent, np.logical_not(deck_doubt))
+    return np.logical_and(np.logical_and(ok, agree), np.asarray(confidence) >= ok_confidence)

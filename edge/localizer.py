@@ -41,7 +41,7 @@ from proteus_edge.calib.equirect import CropSpec, crop_maps
 from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_OUTPUT, STAGE2_OUTPUTS,
                                       Bundle, check_model_io)
 from proteus_edge.core.policy import (OK_CONFIDENCE, confidence_model, cues, predict, sent_as_ok,
-                                      stated_confidence)
+                                      stated_confidence, views_agree)
 from proteus_edge.core.retrieval import ExactSearch, IndexSearch, read_index
 from proteus_edge.core import scene
 from proteus_edge.core.tracker import Tracker, TrackerConfig
@@ -525,8 +525,9 @@ class Localizer:
                 if model is not None:
                     confidence = self._calibrated_confidence(model, ref, top_sims, position,
                                                              sel.history)
+                agree = len(views) == 1 or self._views_agree(desc[1:], ref)
                 status = "ok" if sent_as_ok(sel.consistent, sel.deck_doubt, confidence,
-                                            cfg.ok_confidence) else "coarse"
+                                            cfg.ok_confidence, agree) else "coarse"
         confidence = float(stated_confidence(confidence, sel.deck_doubt, cfg.doubt_confidence))
         t4 = time.perf_counter()
 
@@ -561,6 +562,21 @@ class Localizer:
             latency_ms={"crop": (t1 - t0) * 1e3, "stage1": (t2 - t1) * 1e3,
                         "retrieval": (t3 - t2) * 1e3, "stage2": 0.0, "decide": 0.0,
                         "localize": (t3 - t0) * 1e3})
+
+    def _views_agree(self, view_desc: np.ndarray, ref: int) -> bool:
+        """core/policy.py's views' agreement: each further view's own best map crop (exact
+        search over the crop descriptors; after the tracker is done with the place search,
+        whose similarities the crop search overwrites) on the reference's deck, near it."""
+        search = self._searcher(1)
+        rows = []
+        for d in view_desc:
+            q = d.astype(np.float32) / max(float(np.linalg.norm(d)), 1e-12)
+            found = search.search(q, 1)
+            if found is None:
+                return False
+            rows.append(int(found[0][0]))
+        return bool(views_agree(self.positions[rows], self.deck_index[rows],
+                                self.positions[ref], self.deck_index[ref]))
 
     def _calibrated_confidence(self, m: dict, ref: int, top_sims: np.ndarray, position,
                                history) -> float:

@@ -120,6 +120,7 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
     coarse, consistent, lost = np.ones(n, bool), np.zeros(n, bool), np.zeros(n, bool)
     doubt = np.zeros(n, bool)
     deck = db_deck[top[:, 0]].copy()
+    ref = top[:, 0].copy()
     hist = np.stack([est, est], 1)
     wts = np.full((n, 3), 1.0)
     seqs = [np.flatnonzero(seq == s)[np.argsort(order[seq == s], kind="stable")]
@@ -140,6 +141,7 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
                 top_i, sims_i = tr.with_held_deck(top_i, sims_i, best_on(i))
             sel = tr.select(top_i, sims_i)
             est[i] = pinit[i] = extrap[i] = r1_xy[i] = db_xy[sel.ref]
+            ref[i] = sel.ref
             consistent[i], deck[i], doubt[i] = sel.consistent, sel.deck, sel.deck_doubt
             lost[i] = tr.lost(sel, top_i, sims_i)[0]
             if sel.history is not None and not lost[i]:
@@ -161,7 +163,7 @@ def closed_loop(runner, q_feat, q_yaw, seq, order, top, sims, db_xy, db_deck, db
                       keep=not lost[i])
     return {"est": est, "pinit": pinit, "extrap": extrap, "coarse": coarse, "wts": wts,
             "hist": hist, "consistent": consistent, "r1_xy": r1_xy, "deck": deck, "lost": lost,
-            "doubt": doubt}
+            "doubt": doubt, "ref": ref}
 
 
 def evaluate(data, models_dir, protocol: str = "xhz", cache_dir=DEFAULT_CACHE,
@@ -264,8 +266,9 @@ def score_prepared(prep: Prepared, tracker_config=None) -> dict:
         if protocol != "xhz":
             # the frames the device would send with status "ok": stage 2 ran (not coarse, not
             # lost) and the device's rule (core/policy.py)
+            agree = further_views_agree(prep.queries, per["ref"], len(views))
             ok = ~per["coarse"] & ~per["lost"] & policy.sent_as_ok(
-                per["consistent"], per["doubt"], model_conf, policy.OK_CONFIDENCE)
+                per["consistent"], per["doubt"], model_conf, policy.OK_CONFIDENCE, agree)
             err = per["err"]["stage2"][ok]
             out["status_ok"] = {"n": int(ok.sum()), "share": float(ok.mean()),
                                 "mean_m": float(err.mean()) if len(err) else None,
@@ -276,6 +279,35 @@ def score_prepared(prep: Prepared, tracker_config=None) -> dict:
     out["_per_query"] = {k: per[k] for k in ("deck", "seq", "order", "err", "sims", "hit1",
                                              "coarse", "doubt", "on_map")} | {"cues": x}
     return out
+
+
+def further_views_agree(Q: dict, ref: np.ndarray, n_views: int) -> np.ndarray:
+    """[N] bool: the device's views' agreement (core/policy.py `views_agree`) for each query
+    and its chosen database row `ref`: every further view, searched on its own against the
+    database's crops, finds its best one on the reference's deck within VIEWS_AGREE_M of it.
+    A survey query's own panorama is left out of that search (the protocol's database holds its
+    other crops, and the view behind is one of them). All True with one view."""
+    n = len(Q["q_desc"])
+    if n_views < 2:
+        return np.ones(n, bool)
+    d = Q["q_desc"].shape[1] // n_views
+    crops = Q["db_desc"][:, :d]                      # each database row's own crop, unit
+    usable = np.linalg.norm(crops, axis=1) > 0
+    own = Q["q_frame"][:, None] == Q["db_frame"][None, :] if "q_frame" in Q else None
+    best = []
+    for v in range(1, n_views):
+        view = Q["q_desc"][:, v * d:(v + 1) * d]
+        sims = view @ crops.T
+        sims[:, ~usable] = -np.inf
+        if own is not None:
+            sims[own] = -np.inf
+        row = sims.argmax(axis=1)
+        row[np.linalg.norm(view, axis=1) == 0] = -1          # a missing view agrees with nothing
+        best.append(row)
+    best = np.stack(best, axis=1)                            # [N, V-1]
+    rows = np.maximum(best, 0)
+    return (best >= 0).all(axis=1) & policy.views_agree(
+        Q["db_xy"][rows], Q["db_deck"][rows], Q["db_xy"][ref], Q["db_deck"][ref])
 
 
 def survey_queries(table, desc, feats, split: str = "test", views=SINGLE) -> dict:
@@ -290,7 +322,8 @@ def survey_queries(table, desc, feats, split: str = "test", views=SINGLE) -> dic
         in_db = (table.split == "train") | ((table.split == split) & (table.yaw != 0))
     db = np.flatnonzero(in_db)
     partners = table.partners(views)
-    return {"q": q, "q_xy": table.xy[q], "q_feat": feats[q], "q_deck": table.deck[q],
+    frame = table.frame_ids()
+    return {"q": q, "q_frame": frame[q], "db_frame": frame[db], "q_xy": table.xy[q], "q_feat": feats[q], "q_deck": table.deck[q],
             "q_yaw": table.yaw[q], "q_desc": place_descriptors(desc, partners[q]),
             "seq": table.scene[q], "order": table.index[q], "db_xy": table.xy[db],
             "db_mapped": whole_panoramas(table, in_db)[db],
@@ -374,7 +407,7 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
         est[ok], pinit[ok], wts[ok] = runner(q_feat[ok], fr, pr, az)
         hist[ok] = pr[:, 1:]
         extrap[ok] = 2 * table.xy[h1[ok]] - table.xy[h2[ok]]
-        coarse, consistent, r1_xy = ~ok, ok, stage1_xy
+        coarse, consistent, r1_xy, ref = ~ok, ok, stage1_xy, t1
         doubt, lost = np.zeros(len(q), bool), np.zeros(len(q), bool)    # no tracker
     else:
         deck_best = metrics.best_per_group(Q["q_desc"], Q["db_desc"], Q["db_deck"])
@@ -383,9 +416,9 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
                                           Q.get("exits"), deck_best,
                                           q_xy if true_history else None)
         cl = walk(runner)
-        est, pinit, extrap, coarse, wts, hist, consistent, r1_xy, doubt, lost = (
+        est, pinit, extrap, coarse, wts, hist, consistent, r1_xy, doubt, lost, ref = (
             cl[k] for k in ("est", "pinit", "extrap", "coarse", "wts", "hist", "consistent",
-                            "r1_xy", "doubt", "lost"))
+                            "r1_xy", "doubt", "lost", "ref"))
     estimates = {"stage1": stage1_xy, "stage2": est, "extrap": extrap, "pinit": pinit}
     if protocol != "xhz" and own_track_baselines:
         for name, system in (("own_extrap", extrapolation_output),
@@ -410,7 +443,7 @@ def score(protocol: str, table, feats, runner, Q: dict, tracker_config=None,
     per = {"deck": q_deck, "seq": seq, "order": order, "err": errs, "sims": sims, "hit1": hit1,
            "coarse": coarse, "r1_xy": r1_xy, "hist": hist, "est": est, "pinit": pinit,
            "wts": wts, "doubt": doubt, "consistent": consistent, "lost": lost,
-           "on_map": mapped, "wrong_deck": wrong_deck}
+           "on_map": mapped, "wrong_deck": wrong_deck, "ref": ref}
     return summary, per
 
 

@@ -159,3 +159,41 @@ def test_single_crop_retrieval_gets_its_own_calibrated_confidence(bundles, tmp_p
     m["confidence"] = _confidence(3.0)
     (b / "manifest.json").write_text(json.dumps(m))
     assert third(LocalizerConfig(single_view=True)).confidence == pytest.approx(views_p, abs=1e-6)
+
+
+def test_a_frame_whose_view_behind_finds_another_place_is_not_ok(tmp_path):
+    """core/policy.py's views' agreement: the place is retrieved with both views, but the view
+    behind, on its own, finds a crop elsewhere; stage 2 runs, the confidence is high, and the
+    frame still goes out as "coarse" while the same place seen whole goes out "ok"."""
+    import shutil
+
+    a, b, c = (pano_image(s, W, H) for s in (310, 311, 312))
+    rng = np.random.default_rng(0)
+    # the map's C sees, behind it, nearly what A sees behind it
+    for side in (slice(0, BACK), slice(W - BACK, W)):
+        c[:, side] = np.clip(a[:, side].astype(int) + rng.integers(-6, 7, a[:, side].shape),
+                             0, 255).astype(np.uint8)
+    bundle = build_bundle(tmp_path / "map", [a, b, c], POSITIONS, ["L2"] * 3,
+                          view_offsets=(0, 180))
+    m = json.loads((bundle / "manifest.json").read_text())
+    m["confidence"] = _confidence(3.0)
+    (bundle / "manifest.json").write_text(json.dumps(m))
+    query = c.copy()                   # C ahead, exactly A behind
+    for side in (slice(0, BACK), slice(W - BACK, W)):
+        query[:, side] = a[:, side]
+
+    def third(image):
+        loc = Localizer(load_bundle(bundle, contract=True))
+        out = [loc.localize(Frame(s * 200_000_000, image, "pano", None, None, s))
+               for s in range(3)]
+        assert out[2].stage2_ran and out[2].confidence > 0.9
+        return loc, out[2]
+
+    loc, whole = third(c)
+    assert whole.reference_id == "000002@yaw0" and whole.status == "ok"
+    loc, est = third(query)
+    assert est.reference_id == "000002@yaw0"         # both views together: C
+    behind = loc.stage1.run(["descriptor"], {"image": loc._input[1:2]})[0][0]
+    back = loc._searcher(1).search(behind / np.linalg.norm(behind), 1)[0][0]
+    assert loc.source_ids[back] == "000000@yaw180"   # the view behind alone: A, 17 m away
+    assert est.status == "coarse"

@@ -564,14 +564,17 @@ class Localizer:
                         "localize": (t3 - t0) * 1e3})
 
     def _views_agree(self, view_desc: np.ndarray, ref: int) -> bool:
-        """core/policy.py's views' agreement: each further view's own best map crop (exact
-        search over the crop descriptors; after the tracker is done with the place search,
-        whose similarities the crop search overwrites) on the reference's deck, near it."""
-        search = self._searcher(1)
+        """core/policy.py's views' agreement: each further view's own best map crop on the
+        reference's deck, near it. The view is searched through the place search with the other
+        views' parts zero, which matches it against every row's crop at that view's offset: all
+        the map's crops, through the map's own index, with no second matrix in memory. Runs
+        after the tracker is done with the place search (this overwrites its last query)."""
+        d = view_desc.shape[1]
         rows = []
-        for d in view_desc:
-            q = d.astype(np.float32) / max(float(np.linalg.norm(d)), 1e-12)
-            found = search.search(q, 1)
+        for j, desc in enumerate(view_desc, start=1):
+            q = np.zeros(len(self.view_offsets) * d, np.float32)
+            q[j * d:(j + 1) * d] = desc / max(float(np.linalg.norm(desc)), 1e-12)
+            found = self._place_search.search(q, 1)
             if found is None:
                 return False
             rows.append(int(found[0][0]))

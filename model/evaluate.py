@@ -323,9 +323,10 @@ def survey_queries(table, desc, feats, split: str = "test", views=SINGLE) -> dic
     db = np.flatnonzero(in_db)
     partners = table.partners(views)
     frame = table.frame_ids()
-    return {"q": q, "q_frame": frame[q], "db_frame": frame[db], "q_xy": table.xy[q], "q_feat": feats[q], "q_deck": table.deck[q],
-            "q_yaw": table.yaw[q], "q_desc": place_descriptors(desc, partners[q]),
-            "seq": table.scene[q], "order": table.index[q], "db_xy": table.xy[db],
+    return {"q": q, "q_frame": frame[q], "db_frame": frame[db], "q_xy": table.xy[q],
+            "q_feat": feats[q], "q_deck": table.deck[q], "q_yaw": table.yaw[q],
+            "q_desc": place_descriptors(desc, partners[q]), "seq": table.scene[q],
+            "order": table.index[q], "db_xy": table.xy[db],
             "db_mapped": whole_panoramas(table, in_db)[db],
             "db_feat": feats[db], "db_yaw": table.yaw[db], "db_deck": table.deck[db],
             "db_desc": place_descriptors(desc, partners[db], in_db),

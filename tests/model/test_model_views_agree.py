@@ -24,7 +24,8 @@ def test_views_agree_needs_the_same_deck_and_the_radius():
     assert views_agree(xy, np.zeros((2, 2), int), np.zeros((2, 2)), np.zeros(2, int)).tolist() \
         == [True, False]
     # a disagreeing frame is never ok, whatever else holds
-    assert sent_as_ok(True, False, 0.99, 0.2, True) and not sent_as_ok(True, False, 0.99, 0.2, False)
+    assert sent_as_ok(True, False, 0.99, 0.2, True)
+    assert not sent_as_ok(True, False, 0.99, 0.2, False)
 
 
 def test_the_eval_leaves_the_query_panorama_out_of_the_view_behind_search():

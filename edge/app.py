@@ -73,8 +73,10 @@ def run(config: RunConfig, log_writer=None) -> dict:
         localizer = Localizer(bundle, threads=config.threads, pano_yaw_deg=config.yaw,
                               config=LocalizerConfig(single_view=config.single_view))
         crop = bundle.crop
+        camera = localizer.camera
         source = open_source(config.source, speed=speed,
-                             min_pano_width=min_pano_width_for_crop(crop.width, crop.hfov_deg))
+                             min_pano_width=min_pano_width_for_crop(crop.width, crop.hfov_deg),
+                             camera_size=None if camera is None else (camera.width, camera.height))
         if log_writer is None and config.log:
             log_writer = McapLog(config.log, thumbnails=config.thumbnails > 0)
         if log_writer is not None:    # the log says which release ran and how it was trusted

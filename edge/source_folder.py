@@ -103,5 +103,6 @@ class FolderSource(FrameSource):
                         decode_scale=factor, decode_ms=(time.perf_counter() - t0) * 1e3)
 
 
-def create(spec: str, speed=1.0, min_pano_width=None) -> FolderSource:
+def create(spec: str, speed=1.0, min_pano_width=None, camera_size=None) -> FolderSource:
+    # camera_size is not used: a folder's images carry their own size
     return FolderSource(spec, speed=speed, min_pano_width=min_pano_width)

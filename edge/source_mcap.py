@@ -274,7 +274,8 @@ class McapSource(FrameSource):
             log.warning("skipped message %s", note[:200])
 
 
-def create(spec: str, speed=1.0, min_pano_width=None) -> McapSource:
+def create(spec: str, speed=1.0, min_pano_width=None, camera_size=None) -> McapSource:
+    # camera_size is not used: a recording's images carry their own size
     if not os.path.isfile(spec):
         raise UserError(f"--source {spec}: no such MCAP file")
     with open(spec, "rb") as fh:

@@ -1,8 +1,9 @@
 """Luxonis OAK cameras through depthai 3 (the optional `[oak]` extra).
 
 `oak:` opens the first attached device, `oak:<id>` (device id, USB port name or IP) a given
-one; `?width=W&height=H&fps=F` sets the one output requested from the colour camera (default
-640x480 at 15 fps; the size must be the bundle's calib.yaml, see `calib camera --from-oak`).
+one; `?width=W&height=H&fps=F` sets the one output requested from the colour camera (default:
+the size of the bundle's calib.yaml, 640x480 without one, at 15 fps; see `calib camera
+--from-oak`).
 
 The device is found first (core/oak.py), then opened by its id, and only then is the
 pipeline built on it: a Camera node on the colour socket (CAM_A) with one BGR
@@ -52,13 +53,16 @@ def _fps(text: str) -> float:
 OPTIONS = {"width": _side, "height": _side, "fps": _fps}
 
 
-def parse_spec(spec: str) -> tuple[str, tuple[int, int], float]:
-    """'oak:[ID][?width=W&height=H&fps=F]' -> (ID or '', (W, H), F)."""
+def parse_spec(spec: str, default_size: tuple[int, int] | None = None
+               ) -> tuple[str, tuple[int, int], float]:
+    """'oak:[ID][?width=W&height=H&fps=F]' -> (ID or '', (W, H), F); without a size,
+    `default_size` (the bundle's calibrated one) or DEFAULT_SIZE."""
     body = spec[len("oak:"):] if spec.startswith("oak:") else ""
     wanted, options = split_options(spec, body, OPTIONS)
     if ("width" in options) != ("height" in options):
         raise UserError(f"--source {spec}: give width and height together")
-    size = (options["width"], options["height"]) if "width" in options else DEFAULT_SIZE
+    size = (options["width"], options["height"]) if "width" in options else \
+        tuple(default_size or DEFAULT_SIZE)
     return wanted, size, options.get("fps", DEFAULT_FPS)
 
 
@@ -70,9 +74,9 @@ class OakSource(FrameSource):
     name = "oak"
     live = True
 
-    def __init__(self, spec: str, **kwargs):
+    def __init__(self, spec: str, camera_size: tuple[int, int] | None = None, **kwargs):
         super().__init__(spec, **kwargs)
-        self.wanted, self.size, self.fps = parse_spec(spec)
+        self.wanted, self.size, self.fps = parse_spec(spec, camera_size)
         self.dai = import_depthai(f"--source {spec}")
         self.device = self.pipeline = self.queue = None
         self.index = 0
@@ -158,5 +162,5 @@ class OakSource(FrameSource):
         self._release()
 
 
-def create(spec: str, speed=1.0, min_pano_width=None) -> OakSource:
-    return OakSource(spec, speed=speed, min_pano_width=min_pano_width)
+def create(spec: str, speed=1.0, min_pano_width=None, camera_size=None) -> OakSource:
+    return OakSource(spec, camera_size=camera_size, speed=speed, min_pano_width=min_pano_width)

@@ -331,7 +331,9 @@ class VideoSource(FrameSource):
         self._release()
 
 
-def create(spec: str, speed=1.0, min_pano_width=None) -> VideoSource:
+def create(spec: str, speed=1.0, min_pano_width=None, camera_size=None) -> VideoSource:
+    # camera_size is not used: the mode is the spec's or the driver's (the device may be a
+    # panoramic camera, which calib.yaml does not describe)
     if spec.startswith("v4l2:"):
         device, options = split_options(spec, spec[len("v4l2:"):], OPTIONS)
         device = device or "/dev/video0"

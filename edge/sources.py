@@ -358,8 +358,11 @@ REGISTRY = [
 
 
 def open_source(spec: str, speed: float | str | None = 1.0,
-                min_pano_width: int | None = None) -> FrameSource:
-    """Open the source named by `--source`. Raises UserError with a fix when it cannot."""
+                min_pano_width: int | None = None,
+                camera_size: tuple[int, int] | None = None) -> FrameSource:
+    """Open the source named by `--source`. `camera_size`: the bundle's calibrated camera size
+    (calib.yaml), the size a camera that is told its output (OAK) delivers when the spec names
+    none. Raises UserError with a fix when it cannot."""
     spec = str(spec).strip()
     if not spec:
         raise UserError("--source is empty: give replay.mcap, a pano folder, v4l2:/dev/video0, "
@@ -371,7 +374,8 @@ def open_source(spec: str, speed: float | str | None = 1.0,
     for module_name, matches in REGISTRY:
         if matches(spec):
             module = importlib.import_module(module_name)
-            return module.create(spec, speed=speed_value, min_pano_width=min_pano_width)
+            return module.create(spec, speed=speed_value, min_pano_width=min_pano_width,
+                                 camera_size=camera_size)
     if not os.path.exists(spec):
         raise UserError(f"--source {spec}: no such file or folder (give replay.mcap, a pano "
                         "folder, v4l2:/dev/video0, a video file or oak:)")

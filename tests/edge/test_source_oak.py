@@ -323,6 +323,9 @@ def test_options_parse():
     assert source_oak.parse_spec("oak:1844301011B546F500?width=1280&height=720&fps=30") == \
         ("1844301011B546F500", (1280, 720), 30.0)
     assert source_oak.parse_spec("oak:10.0.0.7") == ("10.0.0.7", (640, 480), 15.0)
+    # the bundle's calibrated size is the default; the spec's own size wins over it
+    assert source_oak.parse_spec("oak:", (1280, 800)) == ("", (1280, 800), 15.0)
+    assert source_oak.parse_spec("oak:?width=320&height=240", (1280, 800))[1] == (320, 240)
 
 
 # ------------------------------------------------------------------ a stand-in for the device
@@ -406,6 +409,16 @@ def fake_oak(monkeypatch):
     monkeypatch.setattr(source_oak.OakSource, "_connect",
                         lambda self, info: device.connect(self, info))
     return device
+
+
+def test_without_a_size_the_source_asks_for_the_calibrated_one(fake_oak):
+    # what `run` passes from the bundle's calib.yaml: a camera calibrated at 320x240 is opened
+    # at 320x240, not at the 640x480 default that every frame would then be refused for
+    source = open_source("oak:?fps=20", camera_size=(320, 240))
+    assert source.size == (320, 240)
+    frame = next(iter(source.frames()))
+    source.close()
+    assert frame.image.shape == (240, 320, 3)
 
 
 def test_frames_come_on_the_host_clock_and_close_releases_the_device(fake_oak):

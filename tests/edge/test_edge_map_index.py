@@ -97,15 +97,20 @@ def test_the_indexed_bundle_localizes_as_the_exact_one(two_bundles):
     assert isinstance(old._place_search, ExactSearch)            # no index: exact, as before
     assert isinstance(new._place_search, IndexSearch) and new.places is None
     assert isinstance(new.features, np.memmap)                   # read per frame from the file
+    statuses = []
     for i in (3, 4, 5, 6, 30, 31, 32):
         frame = Frame(t_ns=i * 200_000_000, image=pano_image(i), kind="pano")
         a, b = old.localize(frame), new.localize(frame)
+        statuses.append(b.status)
         assert a.views == b.views == 2
         assert b.reference_index == a.reference_index
         assert b.similarity == pytest.approx(a.similarity, abs=1e-6)
         assert (b.status, b.stage2_ran) == (a.status, a.stage2_ran)
         assert (b.x, b.y) == (a.x, a.y)                          # stage 2 got the same inputs
     assert np.array_equal(new._rf, old._rf)
+    # "ok" needs the view behind, searched alone, near the reference: through the index (the
+    # place search with the front half zero) as through the exact search
+    assert "ok" in statuses
 
 
 def test_the_index_file_is_verified_like_every_bundle_file(two_bundles, tmp_path):

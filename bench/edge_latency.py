@@ -138,6 +138,7 @@ def build_standin(out: Path, map_size: int) -> None:
 def measure(bundle_path: Path, source: str, threads: int, log_dir: Path,
             single_view: bool = False) -> dict:
     from proteus_edge.core.bundle import load_bundle
+    from proteus_edge.core.ort_session import int8_pairs_saturate
     from proteus_edge.edge.localizer import Localizer, LocalizerConfig
     from proteus_edge.edge.mcap_log import McapLog
     from proteus_edge.edge.runtime import Runtime
@@ -177,6 +178,10 @@ def measure(bundle_path: Path, source: str, threads: int, log_dir: Path,
         "max_speed_stages": {k: {"p50_ms": v["p50_ms"], "p99_ms": v["p99_ms"]}
                              for k, v in max_rep["stages"].items()},
         "decode_scale": "reduced" if need < 1024 else "full",
+        # what the sessions ran: the CPU's default (cpu.int8_exact_kernels) unless the bundle's
+        # weights are 7-bit, whose fast kernel is exact anywhere (core/ort_session.py)
+        "int8_exact_kernels": bool(int8_pairs_saturate() if localizer.exact_int8 is None
+                                   else localizer.exact_int8),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "torch_loaded": "torch" in sys.modules,
     }

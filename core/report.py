@@ -120,7 +120,8 @@ SPEED_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "a
 
 def cpu_info(path: Path = Path("/proc/cpuinfo")) -> dict:
     """The first CPU's model name and speed flags (the kernel's view, Linux), and whether the
-    runtime asks ONNX Runtime for its exact int8 kernels on it by default."""
+    runtime asks ONNX Runtime for its exact int8 kernels on it by default (for a model not
+    known to have 7-bit weights: core/ort_session.py)."""
     from proteus_edge.core.ort_session import int8_pairs_saturate
 
     model, flags = None, None

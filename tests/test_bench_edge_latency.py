@@ -89,7 +89,6 @@ def test_the_exact_int8_knob_reaches_the_sessions(scene):
     assert entries == {"on": "1", "off": None}
 
 
-
 def test_auto_runs_a_7_bit_bundle_on_the_fast_kernel_even_where_8_bit_saturates(
         scene, tmp_path, monkeypatch):
     import shutil
@@ -112,6 +111,7 @@ def test_auto_runs_a_7_bit_bundle_on_the_fast_kernel_even_where_8_bit_saturates(
         except RuntimeError:        # ONNX Runtime: no such entry
             entries[name] = None
     assert entries == {"unrecorded": "1", "7-bit": None}
+
 
 def test_compare_measures_both_configs_on_the_same_frames(scene, tmp_path, capsys):
     rec, bundle = scene

@@ -91,4 +91,3 @@ def test_a_bundle_with_7_bit_weights_runs_the_fast_kernel_on_any_cpu():
     assert exact_int8_for(None) is None and exact_int8_for({}) is None
     assert exact_int8_for({"reduce_range": True}, forced=True) is True
     assert exact_int8_for(None, forced=False) is False
-

@@ -138,7 +138,7 @@ def build_standin(out: Path, map_size: int) -> None:
 def measure(bundle_path: Path, source: str, threads: int, log_dir: Path,
             single_view: bool = False) -> dict:
     from proteus_edge.core.bundle import load_bundle
-    from proteus_edge.core.ort_session import int8_pairs_saturate
+    from proteus_edge.core.ort_session import runs_exact_int8
     from proteus_edge.edge.localizer import Localizer, LocalizerConfig
     from proteus_edge.edge.mcap_log import McapLog
     from proteus_edge.edge.runtime import Runtime
@@ -180,8 +180,7 @@ def measure(bundle_path: Path, source: str, threads: int, log_dir: Path,
         "decode_scale": "reduced" if need < 1024 else "full",
         # what the sessions ran: the CPU's default (cpu.int8_exact_kernels) unless the bundle's
         # weights are 7-bit, whose fast kernel is exact anywhere (core/ort_session.py)
-        "int8_exact_kernels": bool(int8_pairs_saturate() if localizer.exact_int8 is None
-                                   else localizer.exact_int8),
+        "int8_exact_kernels": runs_exact_int8(localizer.exact_int8),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "torch_loaded": "torch" in sys.modules,
     }

@@ -49,6 +49,11 @@ def exact_int8_for(quantization: dict | None, forced: bool | None = None) -> boo
     return None
 
 
+def runs_exact_int8(exact_int8: bool | None = None) -> bool:
+    """Whether sessions made with this `exact_int8` choice run the exact int8 kernels."""
+    return int8_pairs_saturate() if exact_int8 is None else bool(exact_int8)
+
+
 def session_options(threads: int = 1, exact_int8: bool | None = None):
     """Options for every inference session: `threads` intra-op threads, one inter-op, full
     graph optimization, exact int8 on CPUs whose fast kernel saturates. `exact_int8` True or
@@ -61,6 +66,6 @@ def session_options(threads: int = 1, exact_int8: bool | None = None):
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    if int8_pairs_saturate() if exact_int8 is None else exact_int8:
+    if runs_exact_int8(exact_int8):
         opts.add_session_config_entry("session.x64quantprecision", "1")
     return opts

@@ -170,6 +170,9 @@ class Localizer:
         self._rf = np.empty((1, 3, f), np.float32)
         self._rp = np.empty((1, 3, 2), np.float32)
         self._az = np.empty((1, 4), np.float32)
+        # a further view alone as a place query (the other views' parts zero): views' agreement
+        self._view_query = np.zeros(len(self.view_offsets) * self._raw_descriptors.shape[1],
+                                    np.float32)
         self.tracker = Tracker(self.positions, self.deck_index, self.config.tracker(),
                                self._load_deck_exits())
         self._last_t_ns: int | None = None
@@ -525,9 +528,11 @@ class Localizer:
                 if model is not None:
                     confidence = self._calibrated_confidence(model, ref, top_sims, position,
                                                              sel.history)
-                agree = len(views) == 1 or self._views_agree(desc[1:], ref)
-                status = "ok" if sent_as_ok(sel.consistent, sel.deck_doubt, confidence,
-                                            cfg.ok_confidence, agree) else "coarse"
+                ok = sent_as_ok(sel.consistent, sel.deck_doubt, confidence, cfg.ok_confidence)
+                # the view behind's own search only where it decides (a single crop has none)
+                if ok and len(views) > 1:
+                    ok = self._views_agree(desc[1:], ref)
+                status = "ok" if ok else "coarse"
         confidence = float(stated_confidence(confidence, sel.deck_doubt, cfg.doubt_confidence))
         t4 = time.perf_counter()
 
@@ -570,10 +575,12 @@ class Localizer:
         the map's crops, through the map's own index, with no second matrix in memory. Runs
         after the tracker is done with the place search (this overwrites its last query)."""
         d = view_desc.shape[1]
+        q = self._view_query
         rows = []
         for j, desc in enumerate(view_desc, start=1):
-            q = np.zeros(len(self.view_offsets) * d, np.float32)
-            q[j * d:(j + 1) * d] = desc / max(float(np.linalg.norm(desc)), 1e-12)
+            q[:] = 0.0
+            np.multiply(desc, 1.0 / max(float(np.linalg.norm(desc)), 1e-12),
+                        out=q[j * d:(j + 1) * d])
             found = self._place_search.search(q, 1)
             if found is None:
                 return False

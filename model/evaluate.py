@@ -291,14 +291,15 @@ def further_views_agree(Q: dict, ref: np.ndarray, n_views: int) -> np.ndarray:
     if n_views < 2:
         return np.ones(n, bool)
     d = Q["q_desc"].shape[1] // n_views
-    crops = Q["db_desc"][:, :d]                      # each database row's own crop, unit
-    usable = np.linalg.norm(crops, axis=1) > 0
+    # each database row's own crop (the place descriptor's first part), made unit again: a row
+    # whose partner is missing would otherwise weigh √V times more than one that has it
+    crops = Q["db_desc"][:, :d]
+    crops = crops / np.maximum(np.linalg.norm(crops, axis=1, keepdims=True), 1e-12)
     own = Q["q_frame"][:, None] == Q["db_frame"][None, :] if "q_frame" in Q else None
     best = []
     for v in range(1, n_views):
         view = Q["q_desc"][:, v * d:(v + 1) * d]
         sims = view @ crops.T
-        sims[:, ~usable] = -np.inf
         if own is not None:
             sims[own] = -np.inf
         row = sims.argmax(axis=1)

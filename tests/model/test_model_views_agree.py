@@ -50,3 +50,18 @@ def test_the_eval_leaves_the_query_panorama_out_of_the_view_behind_search():
     Q["q_desc"][:, 4:] = 0
     assert further_views_agree(Q, ref, 2).tolist() == [False]
     assert further_views_agree(Q, ref, 1).tolist() == [True]
+
+
+def test_a_database_row_without_its_partner_does_not_weigh_more():
+    # place descriptors as the eval builds them: a row with both views is [a | b] / √2, one
+    # whose partner is missing [a | 0]; the view behind compares with each row's own crop
+    e = np.eye(4, dtype=np.float32)
+    near = unit(0.8 * e[1] + 0.6 * e[2])          # the best crop for the view behind (0.8)
+    far = unit(0.75 * e[1] + 0.66 * e[3])          # a little less similar (0.75), no partner
+    db_desc = np.stack([np.concatenate([near, e[0]]) / np.sqrt(2),
+                        np.concatenate([far, np.zeros(4, np.float32)]),
+                        np.concatenate([e[0], e[3]]) / np.sqrt(2)])
+    Q = {"q_desc": np.concatenate([unit([e[0]]), unit([e[1]])], axis=1) / np.sqrt(2),
+         "db_desc": db_desc, "db_xy": np.array([[10.2, 0.0], [30.0, 0.0], [10.0, 0.0]]),
+         "db_deck": np.array(["L2"] * 3)}
+    assert further_views_agree(Q, np.array([2]), 2).tolist() == [True]

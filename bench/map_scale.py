@@ -9,11 +9,14 @@ the same corridors: the hard case, near-ties everywhere), the rest random unit r
 fresh noisy copies of the bundle's rows. Each method is written as a bundle (the bundle's models,
 a map of that size: "exact" as bundles without an index are, the others with the map index and
 the memory-mapped features) and each configuration runs in its own process, so its peak RSS
-(VmHWM, see peak_rss_mb) is that of the whole runtime: bundle verification, the Localizer with its ONNX
-Runtime sessions, the bundle's selftest frames localized, then every query through
-Localizer.retrieve and Localizer.stage2_position. The index build runs in a process of its own
-too. Times on a shared machine are noisy: compare the methods' ratios within one run; the CPU
-time per query (thread time) is printed beside the wall time.
+(VmHWM, see peak_rss_mb) is that of the whole runtime: bundle verification, the Localizer with
+its ONNX Runtime sessions, the bundle's selftest frames localized, then every query through
+Localizer.retrieve and Localizer.stage2_position, and its view behind alone through
+Localizer.view_top1 (the search the views' agreement makes); the peak RSS is read there, and
+again after each query's first crop alone went through Localizer.retrieve (a perspective
+camera's frames on a panorama map). The index build runs in a process of its own too. Times
+on a shared machine are noisy: compare the methods' ratios within one run; the CPU time per
+query (thread time) is printed beside the wall time.
 """
 from __future__ import annotations
 
@@ -32,15 +35,18 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from vessels import cpu_info, git_commit  # noqa: E402  (the benches' one machine report)
 
-from proteus_edge.core.bundle import MAP_INDEX_FILE  # noqa: E402
+from proteus_edge.core.bundle import MAP_FEATURES_FILE, MAP_INDEX_FILE  # noqa: E402
 from proteus_edge.core.report import write_json  # noqa: E402
 
 DEMO_BUNDLE = Path("/work/main/demo-out/bundle")
 SIZES = (7380, 30000, 108000)
-# name -> faiss factory (None: exact search, the map as bundles without an index hold it)
-METHODS = {"exact": None, "ivf-pq": "IVF{nlist},PQ64", "pca-ivf": "default",
-           "pca-ivf-flat": "PCA64,IVF{nlist},Flat", "pca-ivf-sq8": "PCA64,IVF{nlist},SQ8",
-           "pca-hnsw": "PCA64,HNSW32,Flat"}
+# name -> (faiss factory, what the index holds: the crops, as export builds it, or the place
+# descriptors, as bundles exported before did); None: exact search, the map as bundles without
+# an index hold it
+METHODS = {"exact": None, "pca-ivf": ("default", "crops"),
+           "pca-ivf-places": ("default", "places"), "ivf-pq": ("IVF{nlist},PQ64", "crops"),
+           "pca-ivf-flat": ("PCA64,IVF{nlist},Flat", "crops"),
+           "pca-hnsw": ("PCA64,HNSW32,Flat", "crops")}
 HISTORY_STEP_M = 0.2
 
 
@@ -120,7 +126,7 @@ def make_queries(src: dict, nq: int, sigma: float, rng) -> dict:
 # ------------------------------------------------------------------ bundles per method
 def write_bundle(root: Path, demo: Path, grown: dict, features_npy: Path, method: str,
                  index_entry: dict | None) -> Path:
-    from proteus_edge.core.bundle import MAP_FEATURES_FILE, write_manifest
+    from proteus_edge.core.bundle import write_manifest
 
     out = root / method
     shutil.rmtree(out, ignore_errors=True)
@@ -163,23 +169,26 @@ def run_child(args: list[str]) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def child_build(map_npz: str, factory: str, out: str) -> dict:
+def child_build(map_npz: str, factory: str, over: str, out: str) -> dict:
     from proteus_edge.core.retrieval import build_index, index_layout, write_index
     from proteus_edge.core.views import place_descriptors
 
     t0 = time.perf_counter()
     data = np.load(map_npz)
-    places = place_descriptors(data["descriptors"], data["view_partners"])
-    layout = index_layout(*places.shape)
+    rows = data["descriptors"] if over == "crops" else \
+        place_descriptors(data["descriptors"], data["view_partners"])
+    rows = rows / np.maximum(np.linalg.norm(rows.astype(np.float32), axis=1, keepdims=True),
+                             1e-12)
+    layout = index_layout(*rows.shape)
     if factory != "default":
         nlist = int(layout["factory"].split("IVF")[1].split(",")[0])
         layout["factory"] = factory.format(nlist=nlist)
     if "HNSW" in layout["factory"]:
         layout.pop("nprobe")
     # product quantization trains on 5k rows at most (its k-means per sub-vector is slow)
-    write_index(build_index(places, layout, max_train=5000 if "PQ" in layout["factory"]
+    write_index(build_index(rows, layout, max_train=5000 if "PQ" in layout["factory"]
                             else None), out)
-    return {"layout": layout, "build_s": time.perf_counter() - t0,
+    return {"layout": {**layout, "over": over}, "build_s": time.perf_counter() - t0,
             "peak_rss_mb": peak_rss_mb(), "bytes": Path(out).stat().st_size}
 
 
@@ -205,6 +214,8 @@ def child_run(bundle_dir: str, queries: str, out: str) -> dict:
     top1 = np.empty(n, np.int64)
     topk = np.full((n, loc.config.top_k), -1, np.int64)
     pos = np.empty((n, 2), np.float32)
+    # each further view alone, as the views' agreement searches it (Localizer.view_top1)
+    behind = np.empty((n, q["views"].shape[1] - 1), np.int64)
     for i in range(n):
         w0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         top, _, _ = loc.retrieve(q["views"][i])
@@ -215,9 +226,14 @@ def child_run(bundle_dir: str, queries: str, out: str) -> dict:
                    for j in range(2)]
         pos[i] = loc.stage2_position(int(top[0]), q["features"][i], float(q["azimuth"][i]),
                                      history)
-    np.savez(out, top1=top1, topk=topk, positions=pos, wall=wall, cpu=cpu)
+        behind[i] = [loc.view_top1(j, q["views"][i, j]) for j in range(1, q["views"].shape[1])]
+    peak_views = peak_rss_mb()
+    # then the same queries' first crop alone, as a perspective camera's frames search the map
+    one_crop = np.array([loc.retrieve(q["views"][i, :1])[0][0] for i in range(n)], np.int64)
+    np.savez(out, top1=top1, topk=topk, positions=pos, wall=wall, cpu=cpu, behind=behind,
+             one_crop=one_crop)
     return {"verify_s": t1 - t0, "load_s": t2 - t1, "rss_loaded_mb": rss_loaded,
-            "peak_rss_mb": peak_rss_mb(),
+            "peak_rss_mb": peak_views, "peak_rss_one_crop_mb": peak_rss_mb(),
             "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "selftest_statuses": statuses}
 
@@ -229,6 +245,8 @@ def measure(args, partial=lambda doc: None) -> dict:
     demo = Path(args.bundle)
     data = np.load(demo / "map.npz")
     src = {k: np.asarray(data[k]) for k in data.files}
+    if "features" not in src:       # an indexed bundle keeps them beside the map
+        src["features"] = np.load(demo / MAP_FEATURES_FILE)
     rng = np.random.default_rng(args.seed)
     sigma = noise_scale(src["descriptors"])
     queries = make_queries(src, args.queries, sigma, rng)
@@ -247,11 +265,10 @@ def measure(args, partial=lambda doc: None) -> dict:
         np.savez(probe, descriptors=grown["descriptors"], view_partners=grown["view_partners"])
         results = {}
         for method in args.methods:
-            factory = METHODS[method]
             entry, build = None, None
-            if factory is not None:
+            if METHODS[method] is not None:
                 ipath = where / f"{method}.faiss"
-                build = run_child(["--child-build", str(probe), factory, str(ipath)])
+                build = run_child(["--child-build", str(probe), *METHODS[method], str(ipath)])
                 entry = {"file": MAP_INDEX_FILE, **build["layout"], "path": ipath,
                          "view_offsets_deg": views}
             bdir = write_bundle(where / "bundles", demo, grown, features_npy, method, entry)
@@ -266,6 +283,7 @@ def measure(args, partial=lambda doc: None) -> dict:
         for method, r in results.items():
             row = {"crops": n, "method": method,
                    "peak_rss_mb": r["run"]["peak_rss_mb"],
+                   "peak_rss_one_crop_mb": r["run"]["peak_rss_one_crop_mb"],
                    "rss_after_load_mb": r["run"]["rss_loaded_mb"],
                    "verify_s": r["run"]["verify_s"], "load_s": r["run"]["load_s"],
                    "retrieval_ms": {"p50": float(np.percentile(r["wall"], 50)),
@@ -278,6 +296,11 @@ def measure(args, partial=lambda doc: None) -> dict:
                 same = r["top1"] == exact["top1"]
                 row["recall_at_1_vs_exact"] = float(same.mean())
                 row["top_k_same_vs_exact"] = float((r["topk"] == exact["topk"]).all(1).mean())
+                if r["behind"].size:
+                    row["view_behind_recall_at_1_vs_exact"] = float(
+                        (r["behind"] == exact["behind"]).all(1).mean())
+                row["one_crop_recall_at_1_vs_exact"] = float(
+                    (r["one_crop"] == exact["one_crop"]).mean())
                 diff = np.abs(r["positions"][same] - exact["positions"][same])
                 row["stage2_same_ref_max_diff"] = float(diff.max()) if len(diff) else None
                 row["retrieval_p50_vs_exact"] = (row["retrieval_cpu_ms"]["p50"]
@@ -298,17 +321,21 @@ def print_table(doc: dict) -> None:
     cpu = doc["cpu"]
     print(f"CPU {cpu['model']} ({cpu['cores']} cores, avx2 {cpu['avx2']}, avx512_vnni "
           f"{cpu['avx512_vnni']}); commit {doc['commit']}{' (dirty)' if doc['dirty'] else ''}")
-    print("| crops | method | peak RSS MB | retrieval p50 / p99 ms (wall) | CPU p50 / p99 ms | "
-          "recall@1 vs exact | top-5 same | stage-2 diff, same ref | verify + load s | "
+    print("| crops | method | peak RSS MB (then one-crop queries) | retrieval p50 / p99 ms (wall) "
+          "| CPU p50 / p99 ms | recall@1 vs exact | top-5 same | view behind alone, recall@1 | "
+          "one crop, recall@1 | stage-2 diff, same ref | verify + load s | "
           "index build s / MB RSS |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in doc["rows"]:
         b = r["index"]
-        print(f"| {r['crops']} | {r['method']} | {r['peak_rss_mb']:.0f} | "
+        print(f"| {r['crops']} | {r['method']} | {r['peak_rss_mb']:.0f} "
+              f"({r['peak_rss_one_crop_mb']:.0f}) | "
               f"{r['retrieval_ms']['p50']:.3f} / {r['retrieval_ms']['p99']:.3f} | "
               f"{r['retrieval_cpu_ms']['p50']:.3f} / {r['retrieval_cpu_ms']['p99']:.3f} | "
               f"{r.get('recall_at_1_vs_exact', float('nan')):.3f} | "
               f"{r.get('top_k_same_vs_exact', float('nan')):.3f} | "
+              f"{r.get('view_behind_recall_at_1_vs_exact', float('nan')):.3f} | "
+              f"{r.get('one_crop_recall_at_1_vs_exact', float('nan')):.3f} | "
               f"{r.get('stage2_same_ref_max_diff')} | "
               f"{r['verify_s']:.2f} + {r['load_s']:.2f} | "
               f"{'–' if b is None else '%.1f / %.0f' % (b['build_s'], b['peak_rss_mb'])} |")

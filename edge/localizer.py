@@ -42,7 +42,7 @@ from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_OUTPU
                                       Bundle, check_model_io)
 from proteus_edge.core.policy import (OK_CONFIDENCE, confidence_model, cues, predict, sent_as_ok,
                                       stated_confidence, views_agree)
-from proteus_edge.core.retrieval import ExactSearch, IndexSearch, read_index
+from proteus_edge.core.retrieval import CropIndexSearch, ExactSearch, IndexSearch, read_index
 from proteus_edge.core import scene
 from proteus_edge.core.tracker import Tracker, TrackerConfig
 from proteus_edge.core.errors import UserError
@@ -171,8 +171,6 @@ class Localizer:
         self._rp = np.empty((1, 3, 2), np.float32)
         self._az = np.empty((1, 4), np.float32)
         # a further view alone as a place query (the other views' parts zero): views' agreement
-        self._view_query = np.zeros(len(self.view_offsets) * self._raw_descriptors.shape[1],
-                                    np.float32)
         self.tracker = Tracker(self.positions, self.deck_index, self.config.tracker(),
                                self._load_deck_exits())
         self._last_t_ns: int | None = None
@@ -286,9 +284,7 @@ class Localizer:
             else:
                 self._place_search = self._crop_search
         else:
-            self._place_search = self._load_index(index_info, raw, partners)
-            if len(self.view_offsets) == 1:
-                self._crop_search = self._place_search
+            self._place_search, self._crop_search = self._load_index(index_info, raw, partners)
         # Kept in the file's precision (float16 in exported maps: half the memory of the
         # largest array here); the one retrieved row per frame is widened into stage 2's input.
         self.features = feats if features_file is not None else np.ascontiguousarray(feats)
@@ -306,26 +302,37 @@ class Localizer:
         norms = np.linalg.norm(desc, axis=1, keepdims=True)
         return np.ascontiguousarray(desc / np.maximum(norms, 1e-12))
 
-    def _load_index(self, info: dict, raw: np.ndarray, partners) -> IndexSearch:
+    def _load_index(self, info: dict, raw: np.ndarray, partners) -> tuple:
+        """(place search, one-crop search) through the map index. An index over the crops
+        serves both; one over the place descriptors (bundles exported before) serves the place
+        search, and one-crop frames search exactly (built on the first such frame)."""
         where = f"bundle {self.bundle.path}: manifest map.index"
         views = tuple(info.get("view_offsets_deg", ()))
         if views != self.view_offsets:
             raise UserError(f"{where} was built for the views {list(views)}, the manifest's "
                             f"retrieval uses {list(self.view_offsets)}; re-export the bundle")
+        over = info.get("over", "places")
+        if over not in ("crops", "places"):
+            raise UserError(f"{where}.over is {over!r}: this runtime reads an index over "
+                            f"'crops' or 'places'; update proteus-edge or re-export")
         path = self._map_file(info.get("file"))
         try:
             index = read_index(path)
         except RuntimeError as exc:
             raise UserError(f"{path}: cannot read the map index "
                             f"({str(exc).splitlines()[0]})") from None
-        dim = raw.shape[1] * len(views)
+        dim = raw.shape[1] * (1 if over == "crops" else len(views))
         if index.d != dim or index.ntotal != len(raw):
             raise UserError(f"{path}: the index holds {index.ntotal} rows of {index.d} values, "
                             f"the map {len(raw)} of {dim}; re-export the bundle")
-        if partners is None:
-            partners = np.arange(len(raw))[:, None]
-        return IndexSearch(index, raw, partners.astype(np.int32), info["shortlist"],
-                           info.get("nprobe"), info.get("ef_search"))
+        single = np.arange(len(raw), dtype=np.int32)[:, None]
+        partners = single if partners is None else partners.astype(np.int32)
+        args = (info["shortlist"], info.get("nprobe"), info.get("ef_search"))
+        if over == "places":
+            place = IndexSearch(index, raw, partners, *args)
+            return place, (place if len(views) == 1 else None)
+        crop = CropIndexSearch(index, raw, single, *args)
+        return (crop if len(views) == 1 else CropIndexSearch(index, raw, partners, *args)), crop
 
     def _searcher(self, views: int):
         """The search for a query of `views` crops: the map's own (its index, when it has
@@ -570,23 +577,18 @@ class Localizer:
 
     def _views_agree(self, view_desc: np.ndarray, ref: int) -> bool:
         """core/policy.py's views' agreement: each further view's own best map crop on the
-        reference's deck, near it. The view is searched through the place search with the other
-        views' parts zero, which matches it against every row's crop at that view's offset: all
-        the map's crops, through the map's own index, with no second matrix in memory. Runs
-        after the tracker is done with the place search (this overwrites its last query)."""
-        d = view_desc.shape[1]
-        q = self._view_query
-        rows = []
-        for j, desc in enumerate(view_desc, start=1):
-            q[:] = 0.0
-            np.multiply(desc, 1.0 / max(float(np.linalg.norm(desc)), 1e-12),
-                        out=q[j * d:(j + 1) * d])
-            found = self._place_search.search(q, 1)
-            if found is None:
-                return False
-            rows.append(int(found[0][0]))
+        reference's deck, near it. Runs after the tracker is done with the place search (this
+        overwrites its last query)."""
+        rows = [self.view_top1(j, desc) for j, desc in enumerate(view_desc, start=1)]
+        if None in rows:
+            return False
         return bool(views_agree(self.positions[rows], self.deck_index[rows],
                                 self.positions[ref], self.deck_index[ref]))
+
+    def view_top1(self, view: int, desc: np.ndarray) -> int | None:
+        """The map row whose crop at view `view` best matches `desc` (one view's descriptor),
+        over all the map's crops, or None for a non-finite one."""
+        return self._place_search.view_top1(view, desc, len(self.view_offsets))
 
     def _calibrated_confidence(self, m: dict, ref: int, top_sims: np.ndarray, position,
                                history) -> float:

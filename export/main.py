@@ -40,9 +40,8 @@ from proteus_edge.calib.shipframe import ShipFrame
 from proteus_edge.core.bundle import (MAP_FEATURES_FILE, MAP_INDEX_FILE, pack_bundle,
                                       sign_bundle, write_manifest)
 from proteus_edge.core.errors import UserError
-from proteus_edge.core.retrieval import build_index, index_layout, write_index
+from proteus_edge.core.retrieval import build_map_index, write_index
 from proteus_edge.core.ship import XHZ_DECKS, CoordNorm
-from proteus_edge.core.views import place_descriptors
 from proteus_edge.core.xhz import XHZDataset
 from proteus_edge.export import onnx_export as ox
 from proteus_edge.export.onnx_models import (OnnxStage1, OnnxStage2Runner,
@@ -409,7 +408,7 @@ def write_bundle(c: ExportConfig, s: Survey, stage1: Path, stage2: Path, mapq: M
 
 def _write_map(stage: Path, s: Survey, m: Map, dtype, report: dict) -> dict:
     """map.npz, the stage-2 features as an uncompressed .npy (the edge memory-maps it) and the
-    retrieval index over the place descriptors as stored; returns the manifest's map index
+    retrieval index over the crop descriptors as stored; returns the manifest's map index
     entry. The index build's time and peak memory go into the report."""
     t = s.table
     source_ids = np.array([f"{v.frame.scene}_{v.frame.frame}/yaw_{v.yaw}" for v in t.views])
@@ -422,9 +421,8 @@ def _write_map(stage: Path, s: Survey, m: Map, dtype, report: dict) -> dict:
                  source_ids=source_ids, view_partners=partners)
     np.save(stage / MAP_FEATURES_FILE, np.ascontiguousarray(m.feat.astype(dtype)))
     t0 = time.monotonic()
-    places = place_descriptors(desc, partners)
-    layout = index_layout(*places.shape)
-    write_index(build_index(places, layout), stage / MAP_INDEX_FILE)
+    index, layout = build_map_index(desc)
+    write_index(index, stage / MAP_INDEX_FILE)
     report["map_index"] = {**layout, "build_s": time.monotonic() - t0,
                            "bytes": (stage / MAP_INDEX_FILE).stat().st_size,
                            "peak_rss_mb_after": peak_rss_mb()}

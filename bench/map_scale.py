@@ -170,7 +170,7 @@ def run_child(args: list[str]) -> dict:
 
 
 def child_build(map_npz: str, factory: str, over: str, out: str) -> dict:
-    from proteus_edge.core.retrieval import build_index, index_layout, write_index
+    from proteus_edge.core.map_search import build_index, index_layout, write_index
     from proteus_edge.core.views import place_descriptors
 
     t0 = time.perf_counter()

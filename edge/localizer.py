@@ -3,7 +3,7 @@
 Per frame: query crop in the map's geometry (a panorama: the crop at the mount yaw, and one at
 each further view offset of the manifest's `retrieval`, through the cached remap tables; a
 perspective camera: its precomputed undistort-and-reproject tables) -> stage 1 (descriptor +
-feature, one batched pass over the views) -> top-K cosine search (core/retrieval.py: the bundle's
+feature, one batched pass over the views) -> top-K cosine search (core/map_search.py: the bundle's
 map index with an exact re-rank of its short list, or in a bundle without one a matrix-vector
 product against the float32 map matrix; place descriptors of proteus_edge.core.views for a
 panorama, the crop descriptors for a perspective camera's single view) -> the tracker
@@ -42,7 +42,7 @@ from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_OUTPU
                                       Bundle, check_model_io)
 from proteus_edge.core.policy import (OK_CONFIDENCE, confidence_model, cues, predict, sent_as_ok,
                                       stated_confidence, views_agree)
-from proteus_edge.core.retrieval import CropIndexSearch, ExactSearch, IndexSearch, read_index
+from proteus_edge.core.map_search import CropIndexSearch, ExactSearch, IndexSearch, read_index
 from proteus_edge.core import scene
 from proteus_edge.core.tracker import Tracker, TrackerConfig
 from proteus_edge.core.errors import UserError
@@ -228,7 +228,7 @@ class Localizer:
     def _load_map(self) -> None:
         """map.npz, and where the manifest's `map` names them (bundles exported with a map
         index), the stage-2 features as an uncompressed .npy memory-mapped (a frame reads one
-        row) and the faiss index (core/retrieval.py). Older bundles search exactly, in memory."""
+        row) and the faiss index (core/map_search.py). Older bundles search exactly, in memory."""
         path = self.bundle.file("map.npz")
         info = self.bundle.manifest.get("map") or {}
         features_file, index_info = info.get("features_file"), info.get("index")

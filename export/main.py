@@ -40,7 +40,7 @@ from proteus_edge.calib.shipframe import ShipFrame
 from proteus_edge.core.bundle import (MAP_FEATURES_FILE, MAP_INDEX_FILE, pack_bundle,
                                       sign_bundle, write_manifest)
 from proteus_edge.core.errors import UserError
-from proteus_edge.core.retrieval import build_map_index, write_index
+from proteus_edge.core.map_search import build_map_index, write_index
 from proteus_edge.core.ship import XHZ_DECKS, CoordNorm
 from proteus_edge.core.xhz import XHZDataset
 from proteus_edge.export import onnx_export as ox

@@ -1,4 +1,4 @@
-"""The map index (core/retrieval.py) in the bundle: the same top-1 as exact search where that
+"""The map index (core/map_search.py) in the bundle: the same top-1 as exact search where that
 is certain, for a place query, one crop and one view alone, the same estimates as a bundle
 without it, memory-mapped stage-2 features, the index file verified like every bundle file,
 and bundles without it, or with an index over the place descriptors, still loading."""
@@ -14,8 +14,8 @@ from edge_testkit import build_bundle, pano_image, truth_xy
 from proteus_edge.core.bundle import (MAP_FEATURES_FILE, MAP_INDEX_FILE, load_bundle,
                                       write_manifest)
 from proteus_edge.core.errors import UserError
-from proteus_edge.core.retrieval import (CropIndexSearch, ExactSearch, IndexSearch, build_index,
-                                         build_map_index, index_layout, write_index)
+from proteus_edge.core.map_search import (CropIndexSearch, ExactSearch, IndexSearch, build_index,
+                                          build_map_index, index_layout, write_index)
 from proteus_edge.core.views import place_descriptors
 from proteus_edge.edge.localizer import Localizer
 from proteus_edge.edge.sources import Frame

@@ -186,10 +186,12 @@ class IndexSearch:
         return self._selector_params(rows)
 
     def best_in(self, rows: np.ndarray) -> tuple:
-        """The best of `rows` for the last query: every inverted list, those rows alone."""
-        key = (int(rows[0]), int(rows[-1]), len(rows))
+        """The best of `rows` for the last query: every inverted list, those rows alone. The
+        selector is kept per `rows` array (the caller's deck lists), held with it so that its
+        id stays its own."""
+        key = id(rows)
         if key not in self._selectors:
-            self._selectors[key] = self._best_in_params(rows)
+            self._selectors[key] = (*self._best_in_params(rows), rows)
         got = self._ranked(self._q, 1, self._selectors[key][0])
         if got is None:
             return None, None

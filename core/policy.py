@@ -13,7 +13,10 @@ arrays of frames) run this same code, so the eval's figures are the device's:
 - the views' agreement (`views_agree`): a panorama is retrieved by its views together, and a
   track one door module off can be retrieved that way too, while the view behind, searched on
   its own, still finds the place it is at. A frame is "ok" only where every further view's own
-  best map crop lies on the reference's deck within `VIEWS_AGREE_M` of it.
+  best map crop lies on the reference's deck within `VIEWS_AGREE_M` of it;
+- the deck told apart (`deck_told_apart`): the decks of a ship look alike (one plan, the same
+  stairwell), and a track on the wrong one agrees with itself frame after frame. A frame is "ok"
+  only where the reference's place beats the best place of every other deck by `DECK_MARGIN`.
 """
 from __future__ import annotations
 
@@ -24,6 +27,10 @@ OK_CONFIDENCE = 0.2     # stage 2 ran but the confidence is below this: sent as 
 # A further view's own best crop farther than this from the reference: not "ok". Chosen on the
 # development vessels (docs/experiments.md, "Is ok within 1 m?").
 VIEWS_AGREE_M = 0.5
+# The reference's cosine over the best of every other deck's map places, below which the deck
+# is not told apart: not "ok". The smallest of 0.0005 / 0.001 / 0.002 with no "ok" frame on a
+# wrong deck on the development vessels (docs/experiments.md, "Is the deck told apart?").
+DECK_MARGIN = 0.001
 
 
 def cues(sims: np.ndarray, r1_xy, hist_xy, est_xy, pinit_xy, weights) -> np.ndarray:
@@ -69,10 +76,18 @@ def views_agree(view_xy, view_deck, ref_xy, ref_deck, radius_m: float = VIEWS_AG
     return np.all((d <= radius_m) & same_deck, axis=-1)
 
 
-def sent_as_ok(consistent, deck_doubt, confidence, ok_confidence: float, agree=True):
+def deck_told_apart(ref_sim, other_deck_sim, margin: float = DECK_MARGIN):
+    """Whether the reference's similarity `ref_sim` beats `other_deck_sim`, the best similarity
+    of a map place on any other deck, by `margin`. Scalars or arrays."""
+    return np.asarray(ref_sim, np.float64) - np.asarray(other_deck_sim, np.float64) >= margin
+
+
+def sent_as_ok(consistent, deck_doubt, confidence, ok_confidence: float, agree=True,
+               apart=True):
     """The "ok" status of a frame whose stage 2 ran: the track agrees with the reference, the
     deck is not in doubt, the views agree (`views_agree`; True for a single crop, which has no
-    further view), whatever the model says otherwise, and the confidence reaches
-    `ok_confidence`. Scalars or arrays."""
+    further view), the deck is told apart (`deck_told_apart`), whatever the model says
+    otherwise, and the confidence reaches `ok_confidence`. Scalars or arrays."""
     ok = np.logical_and(consistent, np.logical_not(deck_doubt))
-    return np.logical_and(np.logical_and(ok, agree), np.asarray(confidence) >= ok_confidence)
+    ok = np.logical_and(ok, np.logical_and(agree, apart))
+    return np.logical_and(ok, np.asarray(confidence) >= ok_confidence)

@@ -40,8 +40,8 @@ from proteus_edge.calib.camera import load_calib, undistort_to_crop
 from proteus_edge.calib.equirect import CropSpec, crop_maps
 from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_OUTPUT, STAGE2_OUTPUTS,
                                       Bundle, check_model_io)
-from proteus_edge.core.policy import (OK_CONFIDENCE, confidence_model, cues, predict, sent_as_ok,
-                                      stated_confidence, views_agree)
+from proteus_edge.core.policy import (OK_CONFIDENCE, confidence_model, cues, deck_told_apart,
+                                      predict, sent_as_ok, stated_confidence, views_agree)
 from proteus_edge.core.map_search import CropIndexSearch, ExactSearch, IndexSearch, read_index
 from proteus_edge.core import scene
 from proteus_edge.core.tracker import Tracker, TrackerConfig
@@ -296,6 +296,8 @@ class Localizer:
         self._deck_names = {d.index: d.name for d in self.decks.decks}
         # each deck's rows, for the held deck's best reference when the top-K has none
         self._deck_rows = {int(d): np.flatnonzero(deck == d) for d in np.unique(deck)}
+        # and the rows of every other deck, for the deck margin behind "ok"
+        self._other_deck_rows = {int(d): np.flatnonzero(deck != d) for d in np.unique(deck)}
 
     def _unit_descriptors(self) -> np.ndarray:
         desc = np.asarray(self._raw_descriptors, np.float32)
@@ -536,7 +538,11 @@ class Localizer:
                     confidence = self._calibrated_confidence(model, ref, top_sims, position,
                                                              sel.history)
                 ok = sent_as_ok(sel.consistent, sel.deck_doubt, confidence, cfg.ok_confidence)
-                # the view behind's own search only where it decides (a single crop has none)
+                # the searches behind the last two rules only where they decide: the other
+                # decks' best place (the place query's search), then the view behind's own
+                # search (a single crop has none), which replaces the place query
+                if ok:
+                    ok = self._deck_told_apart(search, ref, sim)
                 if ok and len(views) > 1:
                     ok = self._views_agree(desc[1:], ref)
                 status = "ok" if ok else "coarse"
@@ -574,6 +580,15 @@ class Localizer:
             latency_ms={"crop": (t1 - t0) * 1e3, "stage1": (t2 - t1) * 1e3,
                         "retrieval": (t3 - t2) * 1e3, "stage2": 0.0, "decide": 0.0,
                         "localize": (t3 - t0) * 1e3})
+
+    def _deck_told_apart(self, search, ref: int, sim: float) -> bool:
+        """core/policy.py's deck margin: the reference's similarity `sim` against the best
+        map place of every other deck, for the last query searched."""
+        rows = self._other_deck_rows.get(int(self.deck_index[ref]))
+        if rows is None or not len(rows):
+            return True                 # a map of one deck
+        _, other = search.best_in(rows)
+        return other is not None and bool(deck_told_apart(sim, other))
 
     def _views_agree(self, view_desc: np.ndarray, ref: int) -> bool:
         """core/policy.py's views' agreement: each further view's own best map crop on the

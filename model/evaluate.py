@@ -267,8 +267,9 @@ def score_prepared(prep: Prepared, tracker_config=None) -> dict:
             # the frames the device would send with status "ok": stage 2 ran (not coarse, not
             # lost) and the device's rule (core/policy.py)
             agree = further_views_agree(prep.queries, per["ref"], len(views))
+            apart = policy.deck_told_apart(*reference_and_other_deck(prep.queries, per["ref"]))
             ok = ~per["coarse"] & ~per["lost"] & policy.sent_as_ok(
-                per["consistent"], per["doubt"], model_conf, policy.OK_CONFIDENCE, agree)
+                per["consistent"], per["doubt"], model_conf, policy.OK_CONFIDENCE, agree, apart)
             err = per["err"]["stage2"][ok]
             out["status_ok"] = {"n": int(ok.sum()), "share": float(ok.mean()),
                                 "mean_m": float(err.mean()) if len(err) else None,
@@ -279,6 +280,21 @@ def score_prepared(prep: Prepared, tracker_config=None) -> dict:
     out["_per_query"] = {k: per[k] for k in ("deck", "seq", "order", "err", "sims", "hit1",
                                              "coarse", "doubt", "on_map")} | {"cues": x}
     return out
+
+
+def reference_and_other_deck(Q: dict, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """([N] the cosine of each query and its chosen database row `ref`, [N] the best cosine of
+    a database row on another deck than ref's, -inf where there is none), as the device's
+    place search gives them (core/policy.py `deck_told_apart`). A survey query's own panorama
+    is left out."""
+    q = metrics.l2_normalize(Q["q_desc"])
+    db = metrics.l2_normalize(Q["db_desc"])
+    sims = q @ db.T
+    ref_sim = sims[np.arange(len(ref)), ref]
+    if "q_frame" in Q:
+        sims[Q["q_frame"][:, None] == Q["db_frame"][None, :]] = -np.inf
+    sims[Q["db_deck"][None, :] == Q["db_deck"][ref][:, None]] = -np.inf
+    return ref_sim, sims.max(axis=1)
 
 
 def further_views_agree(Q: dict, ref: np.ndarray, n_views: int) -> np.ndarray:

@@ -12,11 +12,13 @@ the memory-mapped features) and each configuration runs in its own process, so i
 (VmHWM, see peak_rss_mb) is that of the whole runtime: bundle verification, the Localizer with
 its ONNX Runtime sessions, the bundle's selftest frames localized, then every query through
 Localizer.retrieve and Localizer.stage2_position, and its view behind alone through
-Localizer.view_top1 (the search the views' agreement makes); the peak RSS is read there, and
-again after each query's first crop alone went through Localizer.retrieve (a perspective
-camera's frames on a panorama map). The index build runs in a process of its own too. Times
-on a shared machine are noisy: compare the methods' ratios within one run; the CPU time per
-query (thread time) is printed beside the wall time.
+Localizer.view_top1 (the search the views' agreement makes) and the other decks' best place
+through Localizer.deck_apart (the deck margin), as a frame that would otherwise be "ok" searches
+them (their CPU time is reported apart); the peak RSS is read there, and again after each
+query's first crop alone went through Localizer.retrieve (a perspective camera's frames on a
+panorama map). The index build runs in a process of its own too. Times on a shared machine are
+noisy: compare the methods' ratios within one run; the CPU time per query (thread time) is
+printed beside the wall time.
 """
 from __future__ import annotations
 
@@ -216,22 +218,28 @@ def child_run(bundle_dir: str, queries: str, out: str) -> dict:
     pos = np.empty((n, 2), np.float32)
     # each further view alone, as the views' agreement searches it (Localizer.view_top1)
     behind = np.empty((n, q["views"].shape[1] - 1), np.int64)
+    # the searches behind "ok" (the other decks' best place, the view behind alone), as a frame
+    # that would otherwise be "ok" makes them
+    apart, ok_cpu = np.empty(n, bool), np.empty(n)
     for i in range(n):
         w0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-        top, _, _ = loc.retrieve(q["views"][i])
+        top, sims, search = loc.retrieve(q["views"][i])
         cpu[i], wall[i] = (time.thread_time_ns() - c0) / 1e6, (time.perf_counter_ns() - w0) / 1e6
         top1[i] = top[0]
         topk[i, :len(top)] = top
+        c0 = time.thread_time_ns()
+        apart[i] = loc.deck_apart(search, int(top[0]), float(sims[0]))
+        behind[i] = [loc.view_top1(j, q["views"][i, j]) for j in range(1, q["views"].shape[1])]
+        ok_cpu[i] = (time.thread_time_ns() - c0) / 1e6
         history = [(q["history_features"][i, j], q["history_pos"][i, j], float(q["azimuth"][i]))
                    for j in range(2)]
         pos[i] = loc.stage2_position(int(top[0]), q["features"][i], float(q["azimuth"][i]),
                                      history)
-        behind[i] = [loc.view_top1(j, q["views"][i, j]) for j in range(1, q["views"].shape[1])]
     peak_views = peak_rss_mb()
     # then the same queries' first crop alone, as a perspective camera's frames search the map
     one_crop = np.array([loc.retrieve(q["views"][i, :1])[0][0] for i in range(n)], np.int64)
     np.savez(out, top1=top1, topk=topk, positions=pos, wall=wall, cpu=cpu, behind=behind,
-             one_crop=one_crop)
+             one_crop=one_crop, apart=apart, ok_cpu=ok_cpu)
     return {"verify_s": t1 - t0, "load_s": t2 - t1, "rss_loaded_mb": rss_loaded,
             "peak_rss_mb": peak_views, "peak_rss_one_crop_mb": peak_rss_mb(),
             "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -290,6 +298,8 @@ def measure(args, partial=lambda doc: None) -> dict:
                                     "p99": float(np.percentile(r["wall"], 99))},
                    "retrieval_cpu_ms": {"p50": float(np.percentile(r["cpu"], 50)),
                                         "p99": float(np.percentile(r["cpu"], 99))},
+                   "ok_checks_cpu_ms": {"p50": float(np.percentile(r["ok_cpu"], 50)),
+                                        "p99": float(np.percentile(r["ok_cpu"], 99))},
                    "selftest_statuses": r["run"]["selftest_statuses"],
                    "index": r["build"]}
             if exact is not None:
@@ -301,6 +311,7 @@ def measure(args, partial=lambda doc: None) -> dict:
                         (r["behind"] == exact["behind"]).all(1).mean())
                 row["one_crop_recall_at_1_vs_exact"] = float(
                     (r["one_crop"] == exact["one_crop"]).mean())
+                row["deck_apart_same_vs_exact"] = float((r["apart"] == exact["apart"]).mean())
                 diff = np.abs(r["positions"][same] - exact["positions"][same])
                 row["stage2_same_ref_max_diff"] = float(diff.max()) if len(diff) else None
                 row["retrieval_p50_vs_exact"] = (row["retrieval_cpu_ms"]["p50"]
@@ -322,20 +333,22 @@ def print_table(doc: dict) -> None:
     print(f"CPU {cpu['model']} ({cpu['cores']} cores, avx2 {cpu['avx2']}, avx512_vnni "
           f"{cpu['avx512_vnni']}); commit {doc['commit']}{' (dirty)' if doc['dirty'] else ''}")
     print("| crops | method | peak RSS MB (then one-crop queries) | retrieval p50 / p99 ms (wall) "
-          "| CPU p50 / p99 ms | recall@1 vs exact | top-5 same | view behind alone, recall@1 | "
-          "one crop, recall@1 | stage-2 diff, same ref | verify + load s | "
-          "index build s / MB RSS |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| CPU p50 / p99 ms | ok checks CPU p50 / p99 ms | recall@1 vs exact | top-5 same | "
+          "view behind alone, recall@1 | one crop, recall@1 | deck told apart, same | "
+          "stage-2 diff, same ref | verify + load s | index build s / MB RSS |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in doc["rows"]:
         b = r["index"]
         print(f"| {r['crops']} | {r['method']} | {r['peak_rss_mb']:.0f} "
               f"({r['peak_rss_one_crop_mb']:.0f}) | "
               f"{r['retrieval_ms']['p50']:.3f} / {r['retrieval_ms']['p99']:.3f} | "
               f"{r['retrieval_cpu_ms']['p50']:.3f} / {r['retrieval_cpu_ms']['p99']:.3f} | "
+              f"{r['ok_checks_cpu_ms']['p50']:.3f} / {r['ok_checks_cpu_ms']['p99']:.3f} | "
               f"{r.get('recall_at_1_vs_exact', float('nan')):.3f} | "
               f"{r.get('top_k_same_vs_exact', float('nan')):.3f} | "
               f"{r.get('view_behind_recall_at_1_vs_exact', float('nan')):.3f} | "
               f"{r.get('one_crop_recall_at_1_vs_exact', float('nan')):.3f} | "
+              f"{r.get('deck_apart_same_vs_exact', float('nan')):.3f} | "
               f"{r.get('stage2_same_ref_max_diff')} | "
               f"{r['verify_s']:.2f} + {r['load_s']:.2f} | "
               f"{'–' if b is None else '%.1f / %.0f' % (b['build_s'], b['peak_rss_mb'])} |")

@@ -199,6 +199,8 @@ def main(argv=None) -> int:
                     help="keep the real images' frozen activations here (outside the repository)")
     ap.add_argument("--only", nargs="*",
                     help="run the variants whose names hold one of these strings (default: all)")
+    ap.add_argument("--float-first-convs", type=int, default=0, metavar="N",
+                    help="keep the first N convolutions in float (export: 0)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 
@@ -354,6 +356,12 @@ def int8_main(argv=None) -> int:
     ap.add_argument("--float-head", action="store_true",
                     help="keep the pretrained head's 1x1 conv in float (the rest int8)")
     ap.add_argument("--method", default=None, help="calibration method (default: export's)")
+    ap.add_argument("--calib-dim", type=float, default=0.0, metavar="SHARE",
+                    help="this share of the calibration crops darkened as a robot's camera sees "
+                         "a space with its lights dimmed or off (brightness x 0.1-0.5, sensor "
+                         "noise); 0: the survey crops as they are, as export calibrates")
+    ap.add_argument("--float-first-convs", type=int, default=0, metavar="N",
+                    help="keep the first N convolutions in float (export: 0)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 
@@ -389,13 +397,22 @@ def int8_main(argv=None) -> int:
     rows = np.sort(np.random.default_rng(0).choice(train_rows, min(256, len(train_rows)),
                                                    replace=False))
     calib = rgb01_batch([load_view(ds, table.views[r], size) for r in rows])
+    if args.calib_dim > 0:
+        rng = np.random.default_rng(1)
+        dim = rng.random(len(calib)) < args.calib_dim
+        gain = rng.uniform(0.1, 0.5, (int(dim.sum()), 1, 1, 1)).astype(np.float32)
+        noise = rng.normal(0.0, 0.02, calib[dim].shape).astype(np.float32)
+        calib[dim] = np.clip(calib[dim] * gain + noise, 0.0, 1.0)
     prepared = ox.prepare_for_quantization(fp32, args.work / "stage1.prep.onnx")
     settings = QuantSettings(exclude=("/head/",) if args.float_head else (),
-                             method=args.method or QuantSettings.method)
+                             method=args.method or QuantSettings.method,
+                             float_first_convs=args.float_first_convs)
     int8 = quantize_model(prepared, args.work / "stage1.int8.onnx", calib, settings,
                           description="int8 calibration, 256 train crops")
     out = {"p": args.int8, "whiten": args.whiten, "shrink": args.shrink,
-           "float_head": args.float_head, "method": settings.method, "rows": {}}
+           "float_head": args.float_head, "method": settings.method,
+           "calib_dim": args.calib_dim, "float_first_convs": args.float_first_convs,
+           "rows": {}}
     for label, path in (("int8", int8), ("fp32 onnx", fp32)):
         model = onnx_describer(path, threads=2)
         res = {}

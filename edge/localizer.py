@@ -542,7 +542,7 @@ class Localizer:
                 # decks' best place (the place query's search), then the view behind's own
                 # search (a single crop has none), which replaces the place query
                 if ok:
-                    ok = self._deck_told_apart(search, ref, sim)
+                    ok = self.deck_apart(search, ref, sim)
                 if ok and len(views) > 1:
                     ok = self._views_agree(desc[1:], ref)
                 status = "ok" if ok else "coarse"
@@ -581,7 +581,7 @@ class Localizer:
                         "retrieval": (t3 - t2) * 1e3, "stage2": 0.0, "decide": 0.0,
                         "localize": (t3 - t0) * 1e3})
 
-    def _deck_told_apart(self, search, ref: int, sim: float) -> bool:
+    def deck_apart(self, search, ref: int, sim: float) -> bool:
         """core/policy.py's deck margin: the reference's similarity `sim` against the best
         map place of every other deck, for the last query searched."""
         rows = self._other_deck_rows.get(int(self.deck_index[ref]))

@@ -88,6 +88,13 @@ class ExactSearch:
         row = int(rows[np.argmax(self.sims[rows])])
         return row, float(self.sims[row])
 
+    def best_where(self, mask: np.ndarray) -> tuple:
+        """The best row where `mask` [M] holds, for the last query searched."""
+        if not mask.any():
+            return None, None
+        row = int(np.argmax(np.where(mask, self.sims, -np.inf)))
+        return row, float(self.sims[row])
+
     def view_top1(self, view: int, desc: np.ndarray, views: int) -> int | None:
         """The row whose crop at view `view` (of `views`) best matches one view's descriptor
         `desc`, or None for a non-finite one: the search with the other views' parts zero.
@@ -135,6 +142,7 @@ class IndexSearch:
         self.ef_search = int(ef_search or max(2 * self.shortlist, 64))
         self.params = self._params(None, self.nprobe)
         self._q = None
+        self._last = None           # the last search's short list and exact similarities
         self._selectors: dict = {}
         self.view_buffer = None     # view_top1's query (the place index)
 
@@ -165,22 +173,44 @@ class IndexSearch:
         _, found = self.index.search(q[None], self.shortlist, params=params)
         return found[0][found[0] >= 0]
 
-    def _ranked(self, q: np.ndarray, k: int, params):
+    def _scored(self, q: np.ndarray, params):
+        """(candidate rows, their exact similarities), or None."""
         cand = self._candidates(q, params)
         if not len(cand):
             return None
         sims = self.exact(cand, q).astype(np.float32)
-        if not np.isfinite(sims).all():
+        return (cand, sims) if np.isfinite(sims).all() else None
+
+    def _ranked(self, q: np.ndarray, k: int, params):
+        got = self._scored(q, params)
+        if got is None:
             return None
-        order = np.argsort(-sims, kind="stable")[:k]
-        return cand[order], sims[order]
+        order = np.argsort(-got[1], kind="stable")[:k]
+        return got[0][order], got[1][order]
 
     def search(self, q: np.ndarray, k: int):
         q = np.ascontiguousarray(q, np.float32)
+        self._q, self._last = q, None
         if not np.isfinite(q).all():
             return None
-        self._q = q
-        return self._ranked(q, k, self.params)
+        self._last = self._scored(q, self.params)
+        if self._last is None:
+            return None
+        order = np.argsort(-self._last[1], kind="stable")[:k]
+        return self._last[0][order], self._last[1][order]
+
+    def best_where(self, mask: np.ndarray) -> tuple:
+        """The best row where `mask` [M] holds among the last search's short list, exactly
+        ranked, or (None, None): a row as similar as the query's best ones is on it (the map
+        bench checks the decisions taken on it against exact search)."""
+        if self._last is None:
+            return None, None
+        cand, sims = self._last
+        keep = mask[cand]
+        if not keep.any():
+            return None, None
+        i = int(np.argmax(np.where(keep, sims, -np.inf)))
+        return int(cand[i]), float(sims[i])
 
     def _best_in_params(self, rows: np.ndarray) -> tuple:
         return self._selector_params(rows)

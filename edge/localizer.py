@@ -296,8 +296,8 @@ class Localizer:
         self._deck_names = {d.index: d.name for d in self.decks.decks}
         # each deck's rows, for the held deck's best reference when the top-K has none
         self._deck_rows = {int(d): np.flatnonzero(deck == d) for d in np.unique(deck)}
-        # and the rows of every other deck, for the deck margin behind "ok"
-        self._other_deck_rows = {int(d): np.flatnonzero(deck != d) for d in np.unique(deck)}
+        # and which rows lie on another deck, for the deck margin behind "ok"
+        self._other_deck = {int(d): deck != d for d in np.unique(deck)}
 
     def _unit_descriptors(self) -> np.ndarray:
         desc = np.asarray(self._raw_descriptors, np.float32)
@@ -583,12 +583,13 @@ class Localizer:
 
     def deck_apart(self, search, ref: int, sim: float) -> bool:
         """core/policy.py's deck margin: the reference's similarity `sim` against the best
-        map place of every other deck, for the last query searched."""
-        rows = self._other_deck_rows.get(int(self.deck_index[ref]))
-        if rows is None or not len(rows):
-            return True                 # a map of one deck
-        _, other = search.best_in(rows)
-        return other is not None and bool(deck_told_apart(sim, other))
+        map place of every other deck for the last query searched (through an index: the best
+        on its short list, where any place as similar as the reference is)."""
+        other = self._other_deck.get(int(self.deck_index[ref]))
+        if other is None:
+            return True
+        _, best = search.best_where(other)
+        return best is None or bool(deck_told_apart(sim, best))
 
     def _views_agree(self, view_desc: np.ndarray, ref: int) -> bool:
         """core/policy.py's views' agreement: each further view's own best map crop on the

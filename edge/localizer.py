@@ -170,7 +170,6 @@ class Localizer:
         self._rf = np.empty((1, 3, f), np.float32)
         self._rp = np.empty((1, 3, 2), np.float32)
         self._az = np.empty((1, 4), np.float32)
-        # a further view alone as a place query (the other views' parts zero): views' agreement
         self.tracker = Tracker(self.positions, self.deck_index, self.config.tracker(),
                                self._load_deck_exits())
         self._last_t_ns: int | None = None

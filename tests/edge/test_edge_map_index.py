@@ -52,6 +52,7 @@ def test_index_search_finds_the_exact_top1_where_it_is_certain():
     exact = ExactSearch(places)
     rows = rng.choice(m, 200, replace=False)
     group = np.arange(m // 2, m)
+    in_group = np.arange(m) >= m // 2
     for r in rows:
         q = _unit(places[r] + rng.normal(0, 0.02 / np.sqrt(2 * d), 2 * d)).astype(np.float32)
         etop, esims = exact.search(q, 5)
@@ -60,8 +61,15 @@ def test_index_search_finds_the_exact_top1_where_it_is_certain():
             assert top[0] == etop[0] == r
             assert sims[0] == pytest.approx(esims[0], abs=1e-6)
             assert list(top) == sorted(top, key=lambda i: -places[i] @ q)   # best first
+            # the best of a group from the short list: the query's row where it is in the
+            # group, else nothing better than exact search's best of the group
+            row, sim = indexed.best_where(in_group)
+            erow, esim = exact.best_where(in_group)
             if r >= m // 2:
                 assert indexed.best_in(group)[0] == exact.best_in(group)[0] == r
+                assert row == erow == r
+            else:
+                assert sim is None or sim <= esim + 1e-6
 
 
 def test_one_view_alone_finds_the_row_whose_crop_at_that_view_matches():

@@ -51,12 +51,11 @@ import numpy as np
 
 @dataclass
 class TrackerConfig:
-    # Consecutive frames voting for another deck before it flips. On look-alike decks a run's
-    # top-1 names another deck for several frames in a row; 8 (1.6 s at 5 Hz) kept a
-    # development vessel's run off a look-alike deck (deck right 56 -> 93 %) and delays each
-    # real change by 4 frames more than 4 did (docs/experiments.md, "How many votes flip the
-    # deck?").
-    deck_switch_frames: int = 8
+    # Consecutive frames voting for another deck before it flips: at 3 an inspection run flips
+    # to a look-alike deck, more frames only delay a real change (4 frames are 0.8 s at 5 Hz);
+    # 8, better on six development vessels, was worse on the held-out ones. Measured in
+    # docs/experiments.md ("The tracker's deck rules", "How many votes flip the deck?").
+    deck_switch_frames: int = 4
     gate_m: float = 5.0             # a reference this far from the prediction disagrees
     sim_slack: float = 0.05         # similarity below the best that re-ranking may still pick
     reset_frames: int = 5           # disagreeing frames in a row before the track restarts

@@ -172,15 +172,14 @@ def run_child(args: list[str]) -> dict:
 
 
 def child_build(map_npz: str, factory: str, over: str, out: str) -> dict:
-    from proteus_edge.core.map_search import build_index, index_layout, write_index
+    from proteus_edge.core.map_search import (build_index, build_map_index, index_layout,
+                                              write_index)
     from proteus_edge.core.views import place_descriptors
 
     t0 = time.perf_counter()
     data = np.load(map_npz)
     rows = data["descriptors"] if over == "crops" else \
         place_descriptors(data["descriptors"], data["view_partners"])
-    rows = rows / np.maximum(np.linalg.norm(rows.astype(np.float32), axis=1, keepdims=True),
-                             1e-12)
     layout = index_layout(*rows.shape)
     if factory != "default":
         nlist = int(layout["factory"].split("IVF")[1].split(",")[0])
@@ -188,9 +187,13 @@ def child_build(map_npz: str, factory: str, over: str, out: str) -> dict:
     if "HNSW" in layout["factory"]:
         layout.pop("nprobe")
     # product quantization trains on 5k rows at most (its k-means per sub-vector is slow)
-    write_index(build_index(rows, layout, max_train=5000 if "PQ" in layout["factory"]
-                            else None), out)
-    return {"layout": {**layout, "over": over}, "build_s": time.perf_counter() - t0,
+    max_train = 5000 if "PQ" in layout["factory"] else None
+    if over == "crops":     # as export builds it
+        index, layout = build_map_index(rows, layout, max_train=max_train)
+    else:                   # as bundles exported before held it (place rows are unit)
+        index, layout = build_index(rows, layout, max_train=max_train), {**layout, "over": over}
+    write_index(index, out)
+    return {"layout": layout, "build_s": time.perf_counter() - t0,
             "peak_rss_mb": peak_rss_mb(), "bytes": Path(out).stat().st_size}
 
 

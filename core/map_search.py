@@ -160,10 +160,12 @@ class IndexSearch:
         sel = self.faiss.IDSelectorBatch(len(ids), self.faiss.swig_ptr(ids))
         return self._params(sel, self.nlist or 1), (ids, sel)
 
-    def exact(self, rows: np.ndarray, q: np.ndarray) -> np.ndarray:
+    def exact(self, rows: np.ndarray, q: np.ndarray, parts: np.ndarray | None = None
+              ) -> np.ndarray:
         """The exact cosines of `rows`: core/views.place_descriptors' arithmetic on those rows
-        alone, in float32 (it agrees with the whole map's to ~1e-7)."""
-        parts = self.partners[rows]
+        alone, in float32 (it agrees with the whole map's to ~1e-7). `parts` [K, V]: the crops
+        to describe them by instead of their view partners."""
+        parts = self.partners[rows] if parts is None else parts
         u = self.desc[np.maximum(parts, 0)].astype(np.float32)              # [K, V, D]
         u *= ((parts >= 0) / np.maximum(np.linalg.norm(u, axis=2), 1e-12))[:, :, None]
         u = u.reshape(len(rows), -1)
@@ -181,12 +183,16 @@ class IndexSearch:
         sims = self.exact(cand, q).astype(np.float32)
         return (cand, sims) if np.isfinite(sims).all() else None
 
-    def _ranked(self, q: np.ndarray, k: int, params):
-        got = self._scored(q, params)
-        if got is None:
+    @staticmethod
+    def _best(scored, k: int):
+        """The best `k` of `_scored`'s (rows, similarities), best first, or None."""
+        if scored is None:
             return None
-        order = np.argsort(-got[1], kind="stable")[:k]
-        return got[0][order], got[1][order]
+        order = np.argsort(-scored[1], kind="stable")[:k]
+        return scored[0][order], scored[1][order]
+
+    def _ranked(self, q: np.ndarray, k: int, params):
+        return self._best(self._scored(q, params), k)
 
     def search(self, q: np.ndarray, k: int):
         q = np.ascontiguousarray(q, np.float32)
@@ -194,10 +200,7 @@ class IndexSearch:
         if not np.isfinite(q).all():
             return None
         self._last = self._scored(q, self.params)
-        if self._last is None:
-            return None
-        order = np.argsort(-self._last[1], kind="stable")[:k]
-        return self._last[0][order], self._last[1][order]
+        return self._best(self._last, k)
 
     def best_where(self, mask: np.ndarray) -> tuple:
         """The best row where `mask` [M] holds among the last search's short list, exactly
@@ -278,6 +281,5 @@ class CropIndexSearch(IndexSearch):
         crops = crops[self.inverse[view, crops] >= 0]
         if not len(crops):
             return None
-        u = self.desc[crops].astype(np.float32)
-        sims = (u @ q) / np.maximum(np.linalg.norm(u, axis=1), 1e-12)
+        sims = self.exact(crops, q / norm, parts=crops[:, None])
         return int(self.inverse[view, crops[np.argmax(sims)]])

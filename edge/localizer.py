@@ -337,8 +337,9 @@ class Localizer:
 
     def _searcher(self, views: int):
         """The search for a query of `views` crops: the map's own (its index, when it has
-        one), or for one crop on a map of several views, exact search over the crop
-        descriptors, built on the first such frame."""
+        one; an index over the crops also serves one crop), or for one crop on a map of
+        several views without such an index, exact search over the crop descriptors, built
+        on the first such frame."""
         if views > 1:
             return self._place_search
         if self._crop_search is None:

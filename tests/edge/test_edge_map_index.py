@@ -174,21 +174,23 @@ def test_the_index_file_is_verified_like_every_bundle_file(bundles, tmp_path):
         load_bundle(bad)
 
 
-def test_a_manifest_naming_an_unlisted_index_is_refused(bundles, tmp_path):
-    b = shutil.copytree(bundles[1], tmp_path / "b")
+def _with_index_entry(bundle, out, key: str, value):
+    """A copy of `bundle` whose manifest's map.index has `key` set to `value`."""
+    b = shutil.copytree(bundle, out)
     manifest = json.loads((b / "manifest.json").read_text())
     fields = {k: v for k, v in manifest.items() if k not in ("files", "format_version")}
-    fields["map"]["index"]["file"] = "elsewhere.faiss"
+    fields["map"]["index"][key] = value
     write_manifest(b, fields)
+    return b
+
+
+def test_a_manifest_naming_an_unlisted_index_is_refused(bundles, tmp_path):
+    b = _with_index_entry(bundles[1], tmp_path / "b", "file", "elsewhere.faiss")
     with pytest.raises(UserError, match=r"names 'elsewhere.faiss', which is not among its files"):
         Localizer(load_bundle(b, contract=True))
 
 
 def test_an_index_over_something_unknown_is_refused(bundles, tmp_path):
-    b = shutil.copytree(bundles[1], tmp_path / "b")
-    manifest = json.loads((b / "manifest.json").read_text())
-    fields = {k: v for k, v in manifest.items() if k not in ("files", "format_version")}
-    fields["map"]["index"]["over"] = "regions"
-    write_manifest(b, fields)
+    b = _with_index_entry(bundles[1], tmp_path / "b", "over", "regions")
     with pytest.raises(UserError, match=r"map.index.over is 'regions'"):
         Localizer(load_bundle(b, contract=True))

@@ -76,8 +76,10 @@ class TrackerConfig:
     frame_period_s: float = 0.2     # time per frame when the caller gives none (5 Hz)
     # The deck-doubt rule: by a stairwell, which looks the same on every deck, an estimate can be
     # self-consistent on the wrong deck; the rule keeps such frames from going out as "ok"
-    # (measured in docs/experiments.md, "The tracker's deck rules").
-    doubt_frames: int = 4           # recent top-1 votes that must all name the decided deck
+    # (measured in docs/experiments.md, "The tracker's deck rules"). 12 votes (2.4 s at 5 Hz),
+    # not 4: on a look-alike deck the top-1 names the right deck now and then, seldom within 4
+    # frames ("A longer window of deck doubt").
+    doubt_frames: int = 12          # recent top-1 votes that must all name the decided deck
     doubt_confidence: float = 0.5   # the confidence cap while the deck is in doubt
     # The reference gate (0: off). The top-K references are near ties (top-1 to top-5 cosine
     # 0.002 apart, median, demo vessel), so which of them ranks first is close to chance, and

@@ -227,6 +227,21 @@ def test_deck_in_doubt_while_a_recent_top1_names_another_deck():
     assert not step(tr, [9]).deck_doubt
 
 
+def test_a_look_alike_deck_whose_top1_names_the_other_deck_now_and_then_stays_in_doubt():
+    # the track holds deck 2, a look-alike of where the robot is (deck 1); every sixth top-1
+    # names deck 1, never 4 frames in a row, so the deck does not flip back
+    tr = Tracker(POS, DECK)
+    sels = [step(tr, [i] if k % 6 == 5 else [20 + i]) for k, i in enumerate(range(1, 19))]
+    assert {s.deck for s in sels} == {2}
+    # the default window of votes sees deck 1's vote on every frame after its first: none "ok"
+    assert all(s.deck_doubt for s in sels[5:])
+    # a window of 4 votes lets 4 of those 13 frames through
+    short = Tracker(POS, DECK, TrackerConfig(doubt_frames=4))
+    doubt = [step(short, [i] if k % 6 == 5 else [20 + i]).deck_doubt
+             for k, i in enumerate(range(1, 19))]
+    assert doubt[5:].count(False) == 4
+
+
 def test_reference_gate_keeps_the_track_through_a_look_alike_module_for_a_few_frames():
     # the corridor's modules repeat every 3 m: the best reference now and then jumps one
     tr = Tracker(POS, DECK, TrackerConfig(gate_m=5.0, ref_gate_m=1.0, ref_gate_frames=2))

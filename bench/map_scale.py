@@ -16,7 +16,8 @@ Localizer.view_top1 (the search the views' agreement makes) and the other decks'
 through Localizer.deck_apart (the deck margin), as a frame that would otherwise be "ok" searches
 them (their CPU time is reported apart); the peak RSS is read there, and again after each
 query's first crop alone went through Localizer.retrieve (a perspective camera's frames on a
-panorama map). The index build runs in a process of its own too. Times on a shared machine are
+panorama map), and again after the feature rows of a long run (10,000 frames' references at
+random, as stage 2 reads them: what a memory map would keep resident shows there). The index build runs in a process of its own too. Times on a shared machine are
 noisy: compare the methods' ratios within one run; the CPU time per query (thread time) is
 printed beside the wall time.
 """
@@ -42,6 +43,7 @@ from proteus_edge.core.report import write_json  # noqa: E402
 
 DEMO_BUNDLE = Path("/work/main/demo-out/bundle")
 SIZES = (7380, 30000, 108000)
+LONG_RUN_FRAMES = 10_000    # 33 minutes at 5 Hz
 # name -> (faiss factory, what the index holds: the crops, as export builds it, or the place
 # descriptors, as bundles exported before did); None: exact search, the map as bundles without
 # an index hold it
@@ -241,10 +243,15 @@ def child_run(bundle_dir: str, queries: str, out: str) -> dict:
     peak_views = peak_rss_mb()
     # then the same queries' first crop alone, as a perspective camera's frames search the map
     one_crop = np.array([loc.retrieve(q["views"][i, :1])[0][0] for i in range(n)], np.int64)
+    peak_one_crop = peak_rss_mb()
+    # a long run: the reference's feature row of LONG_RUN_FRAMES more frames, anywhere on the map
+    for r in np.random.default_rng(1).integers(0, len(loc.positions), LONG_RUN_FRAMES):
+        loc._rf[0, 0] = loc.features[r]
     np.savez(out, top1=top1, topk=topk, positions=pos, wall=wall, cpu=cpu, behind=behind,
              one_crop=one_crop, apart=apart, ok_cpu=ok_cpu)
     return {"verify_s": t1 - t0, "load_s": t2 - t1, "rss_loaded_mb": rss_loaded,
-            "peak_rss_mb": peak_views, "peak_rss_one_crop_mb": peak_rss_mb(),
+            "peak_rss_mb": peak_views, "peak_rss_one_crop_mb": peak_one_crop,
+            "peak_rss_long_run_mb": peak_rss_mb(),
             "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "selftest_statuses": statuses}
 
@@ -295,6 +302,7 @@ def measure(args, partial=lambda doc: None) -> dict:
             row = {"crops": n, "method": method,
                    "peak_rss_mb": r["run"]["peak_rss_mb"],
                    "peak_rss_one_crop_mb": r["run"]["peak_rss_one_crop_mb"],
+                   "peak_rss_long_run_mb": r["run"]["peak_rss_long_run_mb"],
                    "rss_after_load_mb": r["run"]["rss_loaded_mb"],
                    "verify_s": r["run"]["verify_s"], "load_s": r["run"]["load_s"],
                    "retrieval_ms": {"p50": float(np.percentile(r["wall"], 50)),
@@ -335,7 +343,7 @@ def print_table(doc: dict) -> None:
     cpu = doc["cpu"]
     print(f"CPU {cpu['model']} ({cpu['cores']} cores, avx2 {cpu['avx2']}, avx512_vnni "
           f"{cpu['avx512_vnni']}); commit {doc['commit']}{' (dirty)' if doc['dirty'] else ''}")
-    print("| crops | method | peak RSS MB (then one-crop queries) | retrieval p50 / p99 ms (wall) "
+    print("| crops | method | peak RSS MB (then one-crop queries, then a long run) | retrieval p50 / p99 ms (wall) "
           "| CPU p50 / p99 ms | ok checks CPU p50 / p99 ms | recall@1 vs exact | top-5 same | "
           "view behind alone, recall@1 | one crop, recall@1 | deck told apart, same | "
           "stage-2 diff, same ref | verify + load s | index build s / MB RSS |")
@@ -343,7 +351,7 @@ def print_table(doc: dict) -> None:
     for r in doc["rows"]:
         b = r["index"]
         print(f"| {r['crops']} | {r['method']} | {r['peak_rss_mb']:.0f} "
-              f"({r['peak_rss_one_crop_mb']:.0f}) | "
+              f"({r['peak_rss_one_crop_mb']:.0f}, {r['peak_rss_long_run_mb']:.0f}) | "
               f"{r['retrieval_ms']['p50']:.3f} / {r['retrieval_ms']['p99']:.3f} | "
               f"{r['retrieval_cpu_ms']['p50']:.3f} / {r['retrieval_cpu_ms']['p99']:.3f} | "
               f"{r['ok_checks_cpu_ms']['p50']:.3f} / {r['ok_checks_cpu_ms']['p99']:.3f} | "

@@ -42,6 +42,7 @@ from proteus_edge.core.bundle import (STAGE1_INPUT, STAGE1_OUTPUTS, STAGE2_OUTPU
                                       Bundle, check_model_io)
 from proteus_edge.core.policy import (OK_CONFIDENCE, confidence_model, cues, deck_told_apart,
                                       predict, sent_as_ok, stated_confidence, views_agree)
+from proteus_edge.core.map_features import FeatureRows
 from proteus_edge.core.map_search import CropIndexSearch, ExactSearch, IndexSearch, read_index
 from proteus_edge.core import scene
 from proteus_edge.core.tracker import Tracker, TrackerConfig
@@ -226,8 +227,9 @@ class Localizer:
 
     def _load_map(self) -> None:
         """map.npz, and where the manifest's `map` names them (bundles exported with a map
-        index), the stage-2 features as an uncompressed .npy memory-mapped (a frame reads one
-        row) and the faiss index (core/map_search.py). Older bundles search exactly, in memory."""
+        index), the stage-2 features as an uncompressed .npy read a row per frame
+        (core/map_features.py) and the faiss index (core/map_search.py). Older bundles search
+        exactly, in memory."""
         path = self.bundle.file("map.npz")
         info = self.bundle.manifest.get("map") or {}
         features_file, index_info = info.get("features_file"), info.get("index")
@@ -240,11 +242,10 @@ class Localizer:
             raw = np.asarray(data["descriptors"])
             if features_file is None:
                 feats = np.asarray(data["features"])
+                if feats.dtype not in (np.float16, np.float32):
+                    feats = feats.astype(np.float32)
             else:
-                fpath = self._map_file(features_file)
-                feats = np.load(fpath, mmap_mode="r", allow_pickle=False)
-            if feats.dtype not in (np.float16, np.float32):
-                feats = feats.astype(np.float32)
+                feats = FeatureRows(self._map_file(features_file))
             pos = np.asarray(data["positions"], np.float64)
             yaw = np.asarray(data["yaw"], np.float32)
             deck = np.asarray(data["deck"], np.int64)

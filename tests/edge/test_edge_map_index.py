@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from edge_testkit import build_bundle, pano_image, truth_xy
 from proteus_edge.core.bundle import (MAP_FEATURES_FILE, MAP_INDEX_FILE, load_bundle,
                                       write_manifest)
 from proteus_edge.core.errors import UserError
+from proteus_edge.core.map_features import FeatureRows
 from proteus_edge.core.map_search import (CropIndexSearch, ExactSearch, IndexSearch, build_index,
                                           build_map_index, index_layout, write_index)
 from proteus_edge.core.views import place_descriptors
@@ -142,7 +144,7 @@ def test_the_indexed_bundle_localizes_as_the_exact_one(bundles, which):
     assert isinstance(old._place_search, ExactSearch)            # no index: exact, as before
     kind = CropIndexSearch if which == 1 else IndexSearch
     assert type(new._place_search) is kind and new.places is None
-    assert isinstance(new.features, np.memmap)                   # read per frame from the file
+    assert isinstance(new.features, FeatureRows)                 # read per frame from the file
     statuses = []
     for i in (3, 4, 5, 6, 30, 31, 32):
         frame = Frame(t_ns=i * 200_000_000, image=pano_image(i), kind="pano")
@@ -154,6 +156,7 @@ def test_the_indexed_bundle_localizes_as_the_exact_one(bundles, which):
         assert (b.status, b.stage2_ran) == (a.status, a.stage2_ran)
         assert (b.x, b.y) == (a.x, a.y)                          # stage 2 got the same inputs
     assert np.array_equal(new._rf, old._rf)
+    assert str(new.features.path.resolve()) not in Path("/proc/self/maps").read_text()
     # "ok" needs the view behind, searched alone, near the reference: through the index as
     # through the exact search
     assert "ok" in statuses

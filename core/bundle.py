@@ -8,7 +8,7 @@ robot runs this module (`flash`, `selftest`, `run`), the export writes with it.
     BUNDLE/manifest.json.sig   ed25519 signature over the exact manifest bytes (hex)
     BUNDLE/stage1.onnx, stage2.onnx, map.npz, calib.yaml, selftest/*.jpg
     BUNDLE/map_features.npy, map_index.faiss   (optional, named by manifest `map`: the stage-2
-                               features memory-mapped by the edge, the retrieval index; a
+                               features the edge reads a row per frame, the retrieval index; a
                                bundle without them keeps the features in map.npz and searches
                                exactly)
 

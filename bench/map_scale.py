@@ -17,9 +17,10 @@ through Localizer.deck_apart (the deck margin), as a frame that would otherwise 
 them (their CPU time is reported apart); the peak RSS is read there, and again after each
 query's first crop alone went through Localizer.retrieve (a perspective camera's frames on a
 panorama map), and again after the feature rows of a long run (10,000 frames' references at
-random, as stage 2 reads them: what a memory map would keep resident shows there). The index build runs in a process of its own too. Times on a shared machine are
-noisy: compare the methods' ratios within one run; the CPU time per query (thread time) is
-printed beside the wall time.
+random, as stage 2 reads them: what a memory map would keep resident shows there). The index
+build runs in a process of its own too. Times on a shared machine are noisy: compare the
+methods' ratios within one run; the CPU time per query (thread time) is printed beside the
+wall time.
 """
 from __future__ import annotations
 
@@ -343,8 +344,9 @@ def print_table(doc: dict) -> None:
     cpu = doc["cpu"]
     print(f"CPU {cpu['model']} ({cpu['cores']} cores, avx2 {cpu['avx2']}, avx512_vnni "
           f"{cpu['avx512_vnni']}); commit {doc['commit']}{' (dirty)' if doc['dirty'] else ''}")
-    print("| crops | method | peak RSS MB (then one-crop queries, then a long run) | retrieval p50 / p99 ms (wall) "
-          "| CPU p50 / p99 ms | ok checks CPU p50 / p99 ms | recall@1 vs exact | top-5 same | "
+    print("| crops | method | peak RSS MB (then one-crop queries, then a long run) | "
+          "retrieval p50 / p99 ms (wall) | CPU p50 / p99 ms | ok checks CPU p50 / p99 ms | "
+          "recall@1 vs exact | top-5 same | "
           "view behind alone, recall@1 | one crop, recall@1 | deck told apart, same | "
           "stage-2 diff, same ref | verify + load s | index build s / MB RSS |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")

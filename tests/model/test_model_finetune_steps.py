@@ -29,7 +29,7 @@ def test_deduplicated_step_matches_one_pass_per_row():
         loss = torch.relu(0.1 - (da * dp).sum(-1, keepdim=True) + (da.unsqueeze(1) * dn).sum(-1)).mean()
         loss = loss + (da * dp).sum() * 0.01          # keep every term's gradient non-zero
         loss.backward()
-        return float(loss), [p.grad.clone() for p in params]
+        return float(loss.detach()), [p.grad.clone() for p in params]
 
     def separate():
         da, _ = split.from_acts(anchors)

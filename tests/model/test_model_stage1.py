@@ -11,6 +11,7 @@ import torch
 
 from proteus_edge.calib.equirect import CropSpec, crop
 from proteus_edge.core.errors import UserError
+from proteus_edge.export.onnx_export import export_stage1
 from proteus_edge.model.backbones import load_lite0_state, lite0_weights_path
 from proteus_edge.model.crops_torch import augment, crop_batch
 from proteus_edge.model.encode import SplitStage1
@@ -143,10 +144,7 @@ def test_user_weights_file_for_a_vit(tmp_path):
 
 
 def _onnx_parity(model, x, path):
-    torch.onnx.export(model, (x,), str(path), input_names=["image"],
-                      output_names=["descriptor", "feature"],
-                      dynamic_axes={"image": {0: "N"}, "descriptor": {0: "N"}, "feature": {0: "N"}},
-                      dynamo=False, opset_version=17)
+    export_stage1(model, path, tuple(x.shape[-2:]))       # as export writes it
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     x2 = torch.rand(5, *x.shape[1:])               # another batch size: dynamic batch
     with torch.no_grad():

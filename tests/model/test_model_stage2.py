@@ -8,12 +8,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
+from proteus_edge.export.onnx_export import export_stage2
 from proteus_edge.model.stage2 import (Stage2Model, load_stage2, local_frame, pair_descriptors,
                                        save_stage2, stage2_loss)
 
 F = 32
 NAMES_IN = ["query_feature", "ref_features", "ref_positions", "azimuths"]
-NAMES_OUT = ["position", "p_init", "weights"]
 
 
 def inputs(n=4, seed=0, positions=None):
@@ -142,9 +142,7 @@ def test_stage2_onnx_matches_torch_including_degenerate_geometry(tmp_path, ablat
                                                                  geo_frame):
     m = small(ablate, yaw_encoding, geo_frame)
     path = tmp_path / "s2.onnx"
-    torch.onnx.export(m, inputs(2), str(path), input_names=NAMES_IN, output_names=NAMES_OUT,
-                      dynamic_axes={k: {0: "N"} for k in NAMES_IN + NAMES_OUT},
-                      dynamo=False, opset_version=17)
+    export_stage2(m, path, F)                             # as export writes it
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     fq, fr, p, az = inputs(6, seed=3)
     p[1] = torch.tensor([[0.1, 0.1], [0.3, 0.3], [0.5, 0.5]])       # collinear

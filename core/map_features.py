@@ -44,7 +44,14 @@ class FeatureRows:
         i = int(i)
         if not 0 <= i < self.shape[0]:
             raise IndexError(f"map feature row {i} of {self.shape[0]}")
-        got = os.preadv(self._fd, [self._row], self._offset + i * self._row.nbytes)
+        at = self._offset + i * self._row.nbytes
+        if hasattr(os, "preadv"):       # into the buffer, no allocation
+            got = os.preadv(self._fd, [self._row], at)
+        else:                           # a platform without preadv
+            data = os.pread(self._fd, self._row.nbytes, at)
+            got = len(data)
+            if got == self._row.nbytes:
+                self._row[:] = np.frombuffer(data, self.dtype)
         if got != self._row.nbytes:
             raise UserError(f"{self.path}: the file ends inside feature row {i}; re-export "
                             "the bundle")

@@ -2,6 +2,7 @@
 no memory map left in the process, and a bad file refused in one line."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,10 @@ def mapped(path: Path) -> bool:
     return str(path.resolve()) in Path("/proc/self/maps").read_text()
 
 
-def test_rows_are_the_files_rows_and_the_file_is_not_mapped(tmp_path):
+@pytest.mark.parametrize("preadv", [True, False])
+def test_rows_are_the_files_rows_and_the_file_is_not_mapped(tmp_path, monkeypatch, preadv):
+    if not preadv:                  # a platform without os.preadv reads with os.pread
+        monkeypatch.delattr(os, "preadv", raising=False)
     feats = np.random.default_rng(0).standard_normal((50, 24)).astype(np.float16)
     path = tmp_path / "map_features.npy"
     np.save(path, feats)

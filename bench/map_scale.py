@@ -8,7 +8,7 @@ copies of them with noise of the size of the gap between neighbouring crops (ano
 the same corridors: the hard case, near-ties everywhere), the rest random unit rows. Queries are
 fresh noisy copies of the bundle's rows. Each method is written as a bundle (the bundle's models,
 a map of that size: "exact" as bundles without an index are, the others with the map index and
-the memory-mapped features) and each configuration runs in its own process, so its peak RSS
+the features file) and each configuration runs in its own process, so its peak RSS
 (VmHWM, see peak_rss_mb) is that of the whole runtime: bundle verification, the Localizer with
 its ONNX Runtime sessions, the bundle's selftest frames localized, then every query through
 Localizer.retrieve and Localizer.stage2_position, and its view behind alone through
@@ -245,9 +245,11 @@ def child_run(bundle_dir: str, queries: str, out: str) -> dict:
     # then the same queries' first crop alone, as a perspective camera's frames search the map
     one_crop = np.array([loc.retrieve(q["views"][i, :1])[0][0] for i in range(n)], np.int64)
     peak_one_crop = peak_rss_mb()
-    # a long run: the reference's feature row of LONG_RUN_FRAMES more frames, anywhere on the map
+    # a long run: the reference's feature row of LONG_RUN_FRAMES more frames, anywhere on the
+    # map, copied out as stage 2's input is
+    row = np.empty(loc.features.shape[1], np.float32)
     for r in np.random.default_rng(1).integers(0, len(loc.positions), LONG_RUN_FRAMES):
-        loc._rf[0, 0] = loc.features[r]
+        row[:] = loc.features[r]
     np.savez(out, top1=top1, topk=topk, positions=pos, wall=wall, cpu=cpu, behind=behind,
              one_crop=one_crop, apart=apart, ok_cpu=ok_cpu)
     return {"verify_s": t1 - t0, "load_s": t2 - t1, "rss_loaded_mb": rss_loaded,

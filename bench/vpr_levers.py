@@ -199,8 +199,6 @@ def main(argv=None) -> int:
                     help="keep the real images' frozen activations here (outside the repository)")
     ap.add_argument("--only", nargs="*",
                     help="run the variants whose names hold one of these strings (default: all)")
-    ap.add_argument("--float-first-convs", type=int, default=0, metavar="N",
-                    help="keep the first N convolutions in float (export: 0)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 

@@ -230,10 +230,9 @@ class IndexSearch:
             return None, None
         return int(got[0][0]), float(got[1][0])
 
-    def view_top1(self, view: int, desc: np.ndarray, views: int) -> int | None:
-        """As ExactSearch.view_top1, through the place index (whose ranking of a query with
-        views left out misses the exact top-1 at scale: docs/experiments.md)."""
-        return _top1(self.search(_view_query(self, view, desc, views), 1))
+    # as ExactSearch's, through the place index (whose ranking of a query with views left out
+    # misses the exact top-1 at scale: docs/experiments.md)
+    view_top1 = ExactSearch.view_top1
 
 
 class CropIndexSearch(IndexSearch):

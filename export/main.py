@@ -407,9 +407,9 @@ def write_bundle(c: ExportConfig, s: Survey, stage1: Path, stage2: Path, mapq: M
 
 
 def _write_map(stage: Path, s: Survey, m: Map, dtype, report: dict) -> dict:
-    """map.npz, the stage-2 features as an uncompressed .npy (the edge reads one row per frame) and the
-    retrieval index over the crop descriptors as stored; returns the manifest's map index
-    entry. The index build's time and peak memory go into the report."""
+    """map.npz, the stage-2 features as an uncompressed .npy (the edge reads one row per
+    frame) and the retrieval index over the crop descriptors as stored; returns the manifest's
+    map index entry. The index build's time and peak memory go into the report."""
     t = s.table
     source_ids = np.array([f"{v.frame.scene}_{v.frame.frame}/yaw_{v.yaw}" for v in t.views])
     desc = m.desc.astype(dtype)

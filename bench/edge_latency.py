@@ -2,6 +2,7 @@
 
     python bench/edge_latency.py [--bundle B] [--source S] [--threads 1] [--json PATH]
     python bench/edge_latency.py --compare CONFIG_A CONFIG_B [--bundle B] [--json PATH]
+    python bench/edge_latency.py --isa avx2 ...     AVX-512 and VNNI hidden (bench/hide_avx512.py)
 
 Two passes over the same recording, side by side in one run:
   1. real time (--speed 1, 5 Hz loop): end-to-end and per-stage latency, p50/p99. End to end is
@@ -326,8 +327,13 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--compare", nargs=2, metavar=("CONFIG_A", "CONFIG_B"),
                     help="measure two configurations interleaved in one run (CONFIG below)")
+    ap.add_argument("--isa", choices=("native", "avx2"), default="native",
+                    help="avx2: the kernels of an AVX2-only CPU, AVX-512/VNNI hidden from the run")
     ap.add_argument("--build-standin", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from hide_avx512 import rerun_hidden
+    rerun_hidden(args.isa)
     if args.build_standin:
         build_standin(Path(args.build_standin), args.map_size)
         return 0

@@ -42,7 +42,7 @@ from vessels import cpu_info, git_commit  # noqa: E402  (the benches' one machin
 from proteus_edge.core.bundle import MAP_FEATURES_FILE, MAP_INDEX_FILE  # noqa: E402
 from proteus_edge.core.report import write_json  # noqa: E402
 
-DEMO_BUNDLE = Path("/work/main/demo-out/bundle")
+DEMO_BUNDLE = Path(__file__).resolve().parents[1] / "demo-out" / "bundle"
 SIZES = (7380, 30000, 108000)
 LONG_RUN_FRAMES = 10_000    # 33 minutes at 5 Hz
 # name -> (faiss factory, what the index holds: the crops, as export builds it, or the place

@@ -1,7 +1,7 @@
 """Stage-1 latency at batch 1, fp32 vs int8 ONNX Runtime, one thread and two, measured side by
 side in one run, with the accuracy each precision gives (from the bundle's export parity).
 
-    python bench/stage1_precision.py [--bundle demo-out/bundle] [--models M] [--json PATH]
+    python bench/stage1_precision.py [--bundle demo-out/bundle] [--models M] [--isa avx2] [--json PATH]
 
 The int8 model is the bundle's stage1.onnx; the fp32 one is exported from the models folder
 (default: the one `make demo` trained) into a temporary directory."""
@@ -37,7 +37,12 @@ def main(argv=None) -> int:
     ap.add_argument("--models", type=Path, default=Path(".cache/models-demo-7"))
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--isa", choices=("native", "avx2"), default="native",
+                    help="avx2: the kernels of an AVX2-only CPU, AVX-512/VNNI hidden from the run")
     args = ap.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from hide_avx512 import rerun_hidden
+    rerun_hidden(args.isa)
     manifest_path = args.bundle / "manifest.json"
     if not manifest_path.is_file():
         sys.exit(f"stage1_precision: {args.bundle} is not a bundle (run `make demo` first)")
@@ -72,8 +77,13 @@ def main(argv=None) -> int:
     export_report = args.bundle.parent / "export.json"
     if export_report.is_file():
         result["export_s"] = json.loads(export_report.read_text()).get("times", {}).get("total_s")
+    from proteus_edge.core.report import cpu_info, git_commit
     for k, v in result.items():
         print(f"{k:24s} {v:.3f}" if isinstance(v, float) else f"{k:24s} {v}")
+    result |= {"cpu": cpu_info(), **git_commit(Path(__file__).resolve().parents[1])}
+    hidden = ", hidden: " + " ".join(result["cpu"]["hidden_flags"]) \
+        if result["cpu"]["hidden_flags"] else ""
+    print(f"{'cpu':24s} {result['cpu']['model']} ({' '.join(result['cpu']['flags'])}{hidden})")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")

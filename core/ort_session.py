@@ -14,6 +14,7 @@ numbers on every CPU:
   and the exact one only slower."""
 from __future__ import annotations
 
+import os
 import platform
 from pathlib import Path
 
@@ -21,20 +22,36 @@ VNNI_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 X86 = ("x86_64", "amd64")
 
 
-def int8_pairs_saturate(cpuinfo: Path = Path("/proc/cpuinfo"), machine: str | None = None
-                        ) -> bool:
-    """True on an x86 CPU without VNNI (read from the kernel's CPU flags; False where they
-    cannot be read, e.g. off Linux)."""
-    if (machine or platform.machine()).lower() not in X86:
-        return False
+# set by bench/hide_avx512.c, which hides these flags from the process's CPUID (and so from
+# ONNX Runtime's kernel choice) while the kernel's /proc/cpuinfo still lists them
+HIDDEN_FLAGS_ENV = "PROTEUS_HIDDEN_CPU_FLAGS"
+
+
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo"), less_hidden: bool = True
+              ) -> set[str] | None:
+    """The first CPU's feature flags as this process sees them: the kernel's list (x86 `flags`,
+    ARM `Features`) less any the CPUID shim hides (unless `less_hidden` is False); None where
+    it cannot be read."""
     try:
         text = Path(cpuinfo).read_text()
     except OSError:
-        return False
+        return None
     for line in text.splitlines():
-        if line.startswith("flags"):
-            return not set(line.partition(":")[2].split()) & VNNI_FLAGS
-    return False
+        key, _, val = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            hidden = os.environ.get(HIDDEN_FLAGS_ENV, "") if less_hidden else ""
+            return set(val.split()) - set(hidden.split())
+    return None
+
+
+def int8_pairs_saturate(cpuinfo: Path = Path("/proc/cpuinfo"), machine: str | None = None
+                        ) -> bool:
+    """True on an x86 CPU without VNNI (read from the CPU flags; False where they cannot be
+    read, e.g. off Linux)."""
+    if (machine or platform.machine()).lower() not in X86:
+        return False
+    flags = cpu_flags(cpuinfo)
+    return flags is not None and not flags & VNNI_FLAGS
 
 
 def exact_int8_for(quantization: dict | None, forced: bool | None = None) -> bool | None:

@@ -119,26 +119,28 @@ SPEED_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "a
 
 
 def cpu_info(path: Path = Path("/proc/cpuinfo")) -> dict:
-    """The first CPU's model name and speed flags (the kernel's view, Linux), and whether the
+    """The first CPU's model name and speed flags (the kernel's view, Linux, less any flags
+    bench/hide_avx512.py hides from this process, listed in `hidden_flags`), and whether the
     runtime asks ONNX Runtime for its exact int8 kernels on it by default (for a model not
     known to have 7-bit weights: core/ort_session.py)."""
-    from proteus_edge.core.ort_session import int8_pairs_saturate
+    from proteus_edge.core.ort_session import cpu_flags, int8_pairs_saturate
 
-    model, flags = None, None
+    model = None
     try:
         for line in Path(path).read_text().splitlines():
             key, _, val = (part.strip() for part in line.partition(":"))
             # x86 names the CPU "model name"; ARM kernels "Model" or "Hardware"
-            if key in ("model name", "Model", "Hardware") and model is None:
+            if key in ("model name", "Model", "Hardware"):
                 model = val
-            elif key in ("flags", "Features") and flags is None:
-                flags = set(val.split())
+                break
     except OSError:
         pass
-    model, flags = model or platform.processor() or platform.machine(), flags or set()
+    model, flags = model or platform.processor() or platform.machine(), cpu_flags(path) or set()
+    hidden = (cpu_flags(path, less_hidden=False) or set()) - flags
     return {"model": model, "machine": platform.machine(), "cores": os.cpu_count(),
             "avx2": "avx2" in flags, "avx512_vnni": "avx512_vnni" in flags,
             "flags": [f for f in SPEED_FLAGS if f in flags],
+            "hidden_flags": [f for f in SPEED_FLAGS if f in hidden],
             "int8_exact_kernels": int8_pairs_saturate(path)}
 
 

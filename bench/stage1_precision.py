@@ -1,14 +1,19 @@
-"""Stage-1 latency at batch 1, fp32 vs int8 ONNX Runtime, one thread and two, measured side by
-side in one run, with the accuracy each precision gives (from the bundle's export parity).
+"""Stage-1 latency at batch 1, fp32 vs int8 ONNX Runtime, one thread and two, per CPU kind, with
+the accuracy each precision gives (from the bundle's export parity).
 
-    python bench/stage1_precision.py [--bundle demo-out/bundle] [--models M] [--isa avx2] [--json PATH]
+    python bench/stage1_precision.py [--bundle demo-out/bundle] [--models M] [--isa auto] [--json PATH]
 
-The int8 model is the bundle's stage1.onnx; the fp32 one is exported from the models folder
-(default: the one `make demo` trained) into a temporary directory."""
+The int8 model is the bundle's stage1.onnx, run with the kernels the runtime picks for it; the
+fp32 one is exported from the models folder (default: the one `make demo` trained) into a
+temporary directory. `--isa auto` (default) times this CPU as it is and, where it has AVX-512
+and bench/hide_avx512.py works, also as an AVX2-only CPU; `native` or `avx2` one of them. Each
+CPU kind runs in its own process (the kernels are chosen when ONNX Runtime loads), and the
+processes take turns in blocks of runs, so every configuration sees the same machine load."""
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -16,19 +21,78 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import hide_avx512  # noqa: E402
 
-def time_session(path: Path, x: np.ndarray, threads: int, runs: int) -> float:
-    from proteus_edge.export.quantize import session
+BLOCK = 10          # runs per turn
 
-    s = session(path, threads)
-    for _ in range(5):
-        s.run(None, {"image": x})
-    t = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        s.run(None, {"image": x})
-        t.append((time.perf_counter() - t0) * 1e3)
-    return float(np.median(t))
+
+def serve(fp32: Path, int8: Path, exact_int8: str, shape: list[int]) -> int:
+    """Worker: read "precision threads runs" lines, answer each with its times (ms, JSON)."""
+    import onnxruntime as ort
+
+    from proteus_edge.core.ort_session import session_options
+
+    exact = {"auto": None, "on": True, "off": False}[exact_int8]
+    x = np.random.default_rng(0).random((1, 3, *shape), dtype=np.float32)
+    sessions = {}
+    for line in sys.stdin:
+        precision, threads, runs = line.split()
+        key = (precision, int(threads))
+        if key not in sessions:
+            sessions[key] = ort.InferenceSession(
+                str(fp32 if precision == "fp32" else int8),
+                session_options(int(threads), exact if precision == "int8" else None),
+                providers=["CPUExecutionProvider"])
+            for _ in range(5):
+                sessions[key].run(None, {"image": x})
+        t = []
+        for _ in range(int(runs)):
+            t0 = time.perf_counter()
+            sessions[key].run(None, {"image": x})
+            t.append((time.perf_counter() - t0) * 1e3)
+        print(json.dumps(t), flush=True)
+    return 0
+
+
+def isas_for(choice: str) -> list[str]:
+    if choice != "auto":
+        return [choice]
+    from proteus_edge.core.ort_session import cpu_flags
+
+    if "avx512f" not in (cpu_flags() or set()):
+        return ["native"]                   # an AVX2-only CPU (or not x86): native is all there is
+    try:
+        hide_avx512.build()
+    except hide_avx512.Unavailable as e:
+        print(f"stage1_precision: AVX2-only kernels not timed: {e}", file=sys.stderr)
+        return ["native"]
+    return ["native", "avx2"]
+
+
+def start_worker(isa: str, fp32: Path, int8: Path, exact_int8: str, shape) -> subprocess.Popen:
+    env = hide_avx512.env_with_shim() if isa == "avx2" else None
+    return subprocess.Popen([sys.executable, __file__, "--worker", str(fp32), str(int8),
+                             exact_int8, *map(str, shape)], env=env, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+
+
+def ask(worker: subprocess.Popen, precision: str, threads: int, runs: int) -> list[float]:
+    worker.stdin.write(f"{precision} {threads} {runs}\n")
+    worker.stdin.flush()
+    line = worker.stdout.readline()
+    if not line:
+        sys.exit(f"stage1_precision: a timing worker stopped (exit {worker.wait()})")
+    return json.loads(line)
+
+
+def cpu_of(worker_isa: str) -> dict:
+    """The CPU report as the worker of `worker_isa` sees it."""
+    code = ("import json; from proteus_edge.core.report import cpu_info; "
+            "print(json.dumps(cpu_info()))")
+    env = hide_avx512.env_with_shim() if worker_isa == "avx2" else None
+    return json.loads(subprocess.run([sys.executable, "-c", code], env=env, check=True,
+                                     capture_output=True, text=True).stdout)
 
 
 def main(argv=None) -> int:
@@ -37,12 +101,13 @@ def main(argv=None) -> int:
     ap.add_argument("--models", type=Path, default=Path(".cache/models-demo-7"))
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--json", type=Path)
-    ap.add_argument("--isa", choices=("native", "avx2"), default="native",
-                    help="avx2: the kernels of an AVX2-only CPU, AVX-512/VNNI hidden from the run")
+    ap.add_argument("--isa", choices=("auto", "native", "avx2"), default="auto",
+                    help="which CPU kinds to time: this CPU, as an AVX2-only one, or both (auto)")
+    ap.add_argument("--worker", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from hide_avx512 import rerun_hidden
-    rerun_hidden(args.isa)
+    if args.worker:
+        fp32, int8, exact, h, w = args.worker
+        return serve(Path(fp32), Path(int8), exact, [int(h), int(w)])
     manifest_path = args.bundle / "manifest.json"
     if not manifest_path.is_file():
         sys.exit(f"stage1_precision: {args.bundle} is not a bundle (run `make demo` first)")
@@ -50,20 +115,36 @@ def main(argv=None) -> int:
     if manifest.get("precision") != "int8":
         sys.exit(f"stage1_precision: {args.bundle} is {manifest.get('precision')}, not int8")
     from proteus_edge.export.onnx_export import export_stage1
+    from proteus_edge.core.ort_session import exact_int8_for
     from proteus_edge.model.stage1 import load_stage1
 
     crop = manifest["crop"]
-    x = np.random.default_rng(0).random((1, 3, crop["height"], crop["width"]), dtype=np.float32)
+    shape = [crop["height"], crop["width"]]
+    exact = {None: "auto", True: "on", False: "off"}[exact_int8_for(manifest.get("quantization"))]
+    isas = isas_for(args.isa)
     with tempfile.TemporaryDirectory() as tmp:
-        fp32 = export_stage1(load_stage1(args.models), Path(tmp) / "stage1.fp32.onnx",
-                             (crop["height"], crop["width"]))
+        fp32 = export_stage1(load_stage1(args.models), Path(tmp) / "stage1.fp32.onnx", tuple(shape))
         int8 = args.bundle / "stage1.onnx"
-        result = {"input": [crop["height"], crop["width"]], "runs": args.runs}
-        # Interleaved so both precisions see the same machine load.
+        workers = {isa: start_worker(isa, fp32, int8, exact, shape) for isa in isas}
+        times = {(isa, p, t): [] for isa in isas for p in ("fp32", "int8") for t in (1, 2)}
         for threads in (1, 2):
-            result[f"fp32_ms_{threads}t"] = time_session(fp32, x, threads, args.runs)
-            result[f"int8_ms_{threads}t"] = time_session(int8, x, threads, args.runs)
-            result[f"speedup_{threads}t"] = result[f"fp32_ms_{threads}t"] / result[f"int8_ms_{threads}t"]
+            for done in range(0, args.runs, BLOCK):   # turns: every configuration, a block each
+                for isa in isas:
+                    for precision in ("fp32", "int8"):
+                        times[isa, precision, threads] += ask(
+                            workers[isa], precision, threads, min(BLOCK, args.runs - done))
+        for w in workers.values():
+            w.stdin.close()
+            w.wait()
+        result = {"input": shape, "runs": args.runs, "int8_kernels_exact": exact, "by_isa": {}}
+        for isa in isas:
+            row = {}
+            for threads in (1, 2):
+                for precision in ("fp32", "int8"):
+                    row[f"{precision}_ms_{threads}t"] = float(np.median(
+                        times[isa, precision, threads]))
+                row[f"speedup_{threads}t"] = row[f"fp32_ms_{threads}t"] / row[f"int8_ms_{threads}t"]
+            result["by_isa"][isa] = {**row, "cpu": cpu_of(isa)}
         result["fp32_mb"] = fp32.stat().st_size / 2**20
     result["int8_mb"] = int8.stat().st_size / 2**20
     parity = manifest.get("parity", {})
@@ -77,13 +158,22 @@ def main(argv=None) -> int:
     export_report = args.bundle.parent / "export.json"
     if export_report.is_file():
         result["export_s"] = json.loads(export_report.read_text()).get("times", {}).get("total_s")
-    from proteus_edge.core.report import cpu_info, git_commit
+    from proteus_edge.core.report import git_commit
     for k, v in result.items():
-        print(f"{k:24s} {v:.3f}" if isinstance(v, float) else f"{k:24s} {v}")
-    result |= {"cpu": cpu_info(), **git_commit(Path(__file__).resolve().parents[1])}
-    hidden = ", hidden: " + " ".join(result["cpu"]["hidden_flags"]) \
-        if result["cpu"]["hidden_flags"] else ""
-    print(f"{'cpu':24s} {result['cpu']['model']} ({' '.join(result['cpu']['flags'])}{hidden})")
+        if k != "by_isa":
+            print(f"{k:24s} {v:.3f}" if isinstance(v, float) else f"{k:24s} {v}")
+    print(f"{'cpu kind':34s} {'fp32 1t':>8} {'int8 1t':>8} {'x':>5} {'fp32 2t':>8} {'int8 2t':>8} "
+          f"{'x':>5}  (ms, median of {args.runs})")
+    for isa, row in result["by_isa"].items():
+        cpu = row["cpu"]
+        flags = set(cpu["flags"])
+        kind = "AVX-512" if "avx512f" in flags else "AVX2" if cpu["avx2"] else cpu["machine"]
+        kind = f"{isa} ({kind}{', VNNI' if flags & {'avx512_vnni', 'avx_vnni'} else ''})"
+        print(f"{kind[:34]:34s} {row['fp32_ms_1t']:8.2f} {row['int8_ms_1t']:8.2f} "
+              f"{row['speedup_1t']:5.2f} {row['fp32_ms_2t']:8.2f} {row['int8_ms_2t']:8.2f} "
+              f"{row['speedup_2t']:5.2f}")
+    print(f"cpu: {next(iter(result['by_isa'].values()))['cpu']['model']}")
+    result |= git_commit(Path(__file__).resolve().parents[1])
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")

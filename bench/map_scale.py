@@ -1,7 +1,7 @@
 """The map at scale: retrieval memory, time and recall of each search method on maps of 7k, 30k
 and 108k crops, through the edge localizer itself.
 
-    nice -n 10 python bench/map_scale.py --json map_scale.json [--sizes 7380,30000,108000]
+    nice -n 10 python bench/map_scale.py --json map_scale.json [--sizes 7380,30000,108000] [--isa avx2]
 
 The maps grow from a real bundle's map (default: the `make demo` bundle): its rows first, then
 copies of them with noise of the size of the gap between neighbouring crops (another survey of
@@ -388,7 +388,12 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default="/tmp/proteus-map-scale")
     ap.add_argument("--json", nargs="?", const="-", default=None,
                     help="write the figures as JSON to this file ('-' or no value: stdout)")
+    ap.add_argument("--isa", choices=("native", "avx2"), default="native",
+                    help="avx2: the kernels of an AVX2-only CPU (faiss's AVX2 build included), "
+                         "AVX-512/VNNI hidden from the run and its children")
     args = ap.parse_args(argv)
+    from hide_avx512 import rerun_hidden
+    rerun_hidden(args.isa)
     unknown = [m for m in args.methods if m not in METHODS]
     if unknown:
         ap.error(f"unknown method(s) {unknown}; choose from {list(METHODS)}")

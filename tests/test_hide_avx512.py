@@ -78,3 +78,26 @@ def test_the_command_line_runs_the_command_under_the_shim():
                         "import os; print(os.environ['PROTEUS_HIDDEN_CPU_FLAGS'].split()[0])"],
                        env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.strip() == "avx512f", r.stderr
+
+
+def test_a_bench_asked_for_avx2_runs_itself_again_under_the_shim(tmp_path):
+    shim_env()
+    script = tmp_path / "bench_like.py"
+    script.write_text(
+        "import os, sys\n"
+        f"sys.path.insert(0, {str(Path(hide_avx512.__file__).parent)!r})\n"
+        "from hide_avx512 import rerun_hidden\n"
+        "print('started', flush=True)\n"
+        "rerun_hidden(sys.argv[1])\n"
+        "try:\n"
+        "    from numpy._core._multiarray_umath import __cpu_features__ as f\n"
+        "except ImportError:\n"
+        "    from numpy.core._multiarray_umath import __cpu_features__ as f\n"
+        "print(sys.argv[1], 'hidden' if os.environ.get('PROTEUS_HIDDEN_CPU_FLAGS') else 'as is',"
+        " f['AVX512F'])\n")
+    runs = {isa: subprocess.run([sys.executable, str(script), isa], capture_output=True,
+                                text=True, timeout=60) for isa in ("native", "avx2")}
+    native = probe()["cpuid"]["AVX512F"]
+    assert runs["native"].stdout.split("\n")[:2] == ["started", f"native as is {native}"]
+    # the script started twice: once as asked, once again under the shim
+    assert runs["avx2"].stdout.split("\n")[:3] == ["started", "started", "avx2 hidden False"]

@@ -1,7 +1,8 @@
 """Run a command as if this x86 CPU had no AVX-512, VNNI or AMX: the kernels ONNX Runtime and
 numpy pick on an AVX2-only robot computer, measured on a machine that has more.
 
-    python bench/hide_avx512.py CMD [ARGS...]     e.g. python bench/hide_avx512.py python bench/edge_latency.py
+    python bench/hide_avx512.py CMD [ARGS...]
+    python bench/hide_avx512.py python bench/edge_latency.py       (the same as its --isa avx2)
 
 The benches take `--isa avx2` for the same (they re-run themselves under it). The shim
 (bench/hide_avx512.c, compiled once into .cache/hide-avx512/) is preloaded into the command and
@@ -17,10 +18,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+from proteus_edge.core.ort_session import HIDDEN_FLAGS_ENV   # what the shim sets
+
 REPO = Path(__file__).resolve().parents[1]
 SOURCE = Path(__file__).with_suffix(".c")
 CACHE = REPO / ".cache" / "hide-avx512"
-HIDDEN_ENV = "PROTEUS_HIDDEN_CPU_FLAGS"     # set by the shim; core/ort_session.py reads it
 
 
 class Unavailable(RuntimeError):
@@ -62,7 +64,7 @@ def build() -> Path:
 
 def hidden() -> bool:
     """Whether this process runs under the shim."""
-    return bool(os.environ.get(HIDDEN_ENV))
+    return bool(os.environ.get(HIDDEN_FLAGS_ENV))
 
 
 def env_with_shim(env: dict | None = None) -> dict:

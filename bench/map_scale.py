@@ -1,7 +1,8 @@
 """The map at scale: retrieval memory, time and recall of each search method on maps of 7k, 30k
 and 108k crops, through the edge localizer itself.
 
-    nice -n 10 python bench/map_scale.py --json map_scale.json [--sizes 7380,30000,108000] [--isa avx2]
+    nice -n 10 python bench/map_scale.py --json map_scale.json [--sizes 7380,30000,108000]
+        [--isa avx2]
 
 The maps grow from a real bundle's map (default: the `make demo` bundle): its rows first, then
 copies of them with noise of the size of the gap between neighbouring crops (another survey of

@@ -1,7 +1,8 @@
 """Stage-1 latency at batch 1, fp32 vs int8 ONNX Runtime, one thread and two, per CPU kind, with
 the accuracy each precision gives (from the bundle's export parity).
 
-    python bench/stage1_precision.py [--bundle demo-out/bundle] [--models M] [--isa auto] [--json PATH]
+    python bench/stage1_precision.py [--bundle demo-out/bundle] [--models M] [--isa auto]
+        [--json PATH]
 
 The int8 model is the bundle's stage1.onnx, run with the kernels the runtime picks for it; the
 fp32 one is exported from the models folder (default: the one `make demo` trained) into a
@@ -114,8 +115,8 @@ def main(argv=None) -> int:
     manifest = json.loads(manifest_path.read_text())
     if manifest.get("precision") != "int8":
         sys.exit(f"stage1_precision: {args.bundle} is {manifest.get('precision')}, not int8")
-    from proteus_edge.export.onnx_export import export_stage1
     from proteus_edge.core.ort_session import exact_int8_for
+    from proteus_edge.export.onnx_export import export_stage1
     from proteus_edge.model.stage1 import load_stage1
 
     crop = manifest["crop"]

@@ -50,8 +50,10 @@ def localizer(scene):
 # ---------------------------------------------------------------------------- a camera device
 class FakeCamera:
     """A camera on a USB cable, as the runtime sees one through its driver: while plugged it
-    delivers a frame every 1/fps s; unplugged, a read raises ENODEV and so does an open;
-    `silent`, it is there but delivers nothing (a read comes back empty)."""
+    delivers a frame every 1/fps s, stamped when it was captured (as a driver stamps it, so
+    a slow reader does not make a frame taken before an unplug look newer); unplugged, a read
+    raises ENODEV and so does an open; `silent`, it is there but delivers nothing (a read
+    comes back empty)."""
 
     def __init__(self, fps: float = 20.0):
         self.period = 1.0 / fps
@@ -69,10 +71,11 @@ class FakeCamera:
         time.sleep(self.period)
         if not self.plugged:
             raise OSError(errno.ENODEV, "No such device")
+        t_ns = time.monotonic_ns()
         if self.silent:
             return None
         self.index += 1
-        return pano_image(self.index % N)
+        return t_ns, pano_image(self.index % N)
 
 
 class CameraSource(FrameSource):
@@ -88,8 +91,8 @@ class CameraSource(FrameSource):
 
     def _frames(self):
         while not self._closed:
-            image = self.device.read()
-            yield None if image is None else Frame(time.monotonic_ns(), image, "pano")
+            got = self.device.read()
+            yield None if got is None else Frame(got[0], got[1], "pano")
 
     def reopen(self) -> None:
         self.device.open()

@@ -40,6 +40,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from hide_avx512 import add_isa_option, rerun_hidden  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 CACHE = REPO / ".cache" / "bench-edge"
 DEMO_BUNDLE = REPO / "demo-out" / "bundle"
@@ -327,12 +330,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--compare", nargs=2, metavar=("CONFIG_A", "CONFIG_B"),
                     help="measure two configurations interleaved in one run (CONFIG below)")
-    ap.add_argument("--isa", choices=("native", "avx2"), default="native",
-                    help="avx2: the kernels of an AVX2-only CPU, AVX-512/VNNI hidden from the run")
+    add_isa_option(ap)
     ap.add_argument("--build-standin", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from hide_avx512 import rerun_hidden
     rerun_hidden(args.isa)
     if args.build_standin:
         build_standin(Path(args.build_standin), args.map_size)

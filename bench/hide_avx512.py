@@ -73,6 +73,13 @@ def env_with_shim(env: dict | None = None) -> dict:
     return env
 
 
+def add_isa_option(ap) -> None:
+    """The benches' `--isa native|avx2` option (argparse); call `rerun_hidden` with its value."""
+    ap.add_argument("--isa", choices=("native", "avx2"), default="native",
+                    help="avx2: the kernels of an AVX2-only CPU (ONNX Runtime's, numpy's, "
+                         "faiss's), AVX-512/VNNI hidden from the run and its children")
+
+
 def rerun_hidden(isa: str) -> None:
     """For a bench's `--isa`: 'native' does nothing; 'avx2' re-runs this script under the shim
     (returns at once when already under it); exits with one line where it cannot."""

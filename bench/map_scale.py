@@ -39,6 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from vessels import cpu_info, git_commit  # noqa: E402  (the benches' one machine report)
+from hide_avx512 import add_isa_option, rerun_hidden  # noqa: E402
 
 from proteus_edge.core.bundle import MAP_FEATURES_FILE, MAP_INDEX_FILE  # noqa: E402
 from proteus_edge.core.report import write_json  # noqa: E402
@@ -389,11 +390,8 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default="/tmp/proteus-map-scale")
     ap.add_argument("--json", nargs="?", const="-", default=None,
                     help="write the figures as JSON to this file ('-' or no value: stdout)")
-    ap.add_argument("--isa", choices=("native", "avx2"), default="native",
-                    help="avx2: the kernels of an AVX2-only CPU (faiss's AVX2 build included), "
-                         "AVX-512/VNNI hidden from the run and its children")
+    add_isa_option(ap)
     args = ap.parse_args(argv)
-    from hide_avx512 import rerun_hidden
     rerun_hidden(args.isa)
     unknown = [m for m in args.methods if m not in METHODS]
     if unknown:

@@ -29,10 +29,14 @@ BLOCK = 10          # runs per turn
 
 
 def serve(fp32: Path, int8: Path, exact_int8: str, shape: list[int]) -> int:
-    """Worker: read "precision threads runs" lines, answer each with its times (ms, JSON)."""
+    """Worker: first the CPU as this process sees it (JSON), then read "precision threads runs"
+    lines and answer each with its times (ms, JSON)."""
     import onnxruntime as ort
 
     from proteus_edge.core.ort_session import session_options
+    from proteus_edge.core.report import cpu_info
+
+    print(json.dumps(cpu_info()), flush=True)
 
     exact = {"auto": None, "on": True, "off": False}[exact_int8]
     x = np.random.default_rng(0).random((1, 3, *shape), dtype=np.float32)
@@ -71,29 +75,27 @@ def isas_for(choice: str) -> list[str]:
     return ["native", "avx2"]
 
 
-def start_worker(isa: str, fp32: Path, int8: Path, exact_int8: str, shape) -> subprocess.Popen:
+def start_worker(isa: str, fp32: Path, int8: Path, exact_int8: str, shape
+                 ) -> tuple[subprocess.Popen, dict]:
+    """(the worker process, the CPU report as it sees it)."""
     env = hide_avx512.env_with_shim() if isa == "avx2" else None
-    return subprocess.Popen([sys.executable, __file__, "--worker", str(fp32), str(int8),
-                             exact_int8, *map(str, shape)], env=env, stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True)
+    worker = subprocess.Popen([sys.executable, __file__, "--worker", str(fp32), str(int8),
+                               exact_int8, *map(str, shape)], env=env, stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    return worker, _answer(worker)
 
 
-def ask(worker: subprocess.Popen, precision: str, threads: int, runs: int) -> list[float]:
-    worker.stdin.write(f"{precision} {threads} {runs}\n")
-    worker.stdin.flush()
+def _answer(worker: subprocess.Popen):
     line = worker.stdout.readline()
     if not line:
         sys.exit(f"stage1_precision: a timing worker stopped (exit {worker.wait()})")
     return json.loads(line)
 
 
-def cpu_of(worker_isa: str) -> dict:
-    """The CPU report as the worker of `worker_isa` sees it."""
-    code = ("import json; from proteus_edge.core.report import cpu_info; "
-            "print(json.dumps(cpu_info()))")
-    env = hide_avx512.env_with_shim() if worker_isa == "avx2" else None
-    return json.loads(subprocess.run([sys.executable, "-c", code], env=env, check=True,
-                                     capture_output=True, text=True).stdout)
+def ask(worker: subprocess.Popen, precision: str, threads: int, runs: int) -> list[float]:
+    worker.stdin.write(f"{precision} {threads} {runs}\n")
+    worker.stdin.flush()
+    return _answer(worker)
 
 
 def main(argv=None) -> int:
@@ -126,7 +128,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         fp32 = export_stage1(load_stage1(args.models), Path(tmp) / "stage1.fp32.onnx", tuple(shape))
         int8 = args.bundle / "stage1.onnx"
-        workers = {isa: start_worker(isa, fp32, int8, exact, shape) for isa in isas}
+        started = {isa: start_worker(isa, fp32, int8, exact, shape) for isa in isas}
+        workers = {isa: w for isa, (w, _) in started.items()}
         times = {(isa, p, t): [] for isa in isas for p in ("fp32", "int8") for t in (1, 2)}
         for threads in (1, 2):
             for done in range(0, args.runs, BLOCK):   # turns: every configuration, a block each
@@ -145,7 +148,7 @@ def main(argv=None) -> int:
                     row[f"{precision}_ms_{threads}t"] = float(np.median(
                         times[isa, precision, threads]))
                 row[f"speedup_{threads}t"] = row[f"fp32_ms_{threads}t"] / row[f"int8_ms_{threads}t"]
-            result["by_isa"][isa] = {**row, "cpu": cpu_of(isa)}
+            result["by_isa"][isa] = {**row, "cpu": started[isa][1]}
         result["fp32_mb"] = fp32.stat().st_size / 2**20
     result["int8_mb"] = int8.stat().st_size / 2**20
     parity = manifest.get("parity", {})

@@ -15,6 +15,8 @@ import numpy as np
 
 from proteus_edge.core.errors import UserError
 
+_PREADV = hasattr(os, "preadv")     # into the row buffer, no allocation (not on every platform)
+
 
 class FeatureRows:
     """Rows of a C-ordered 2-D .npy, read on demand. `rows[i]` returns the row in a buffer that
@@ -45,7 +47,7 @@ class FeatureRows:
         if not 0 <= i < self.shape[0]:
             raise IndexError(f"map feature row {i} of {self.shape[0]}")
         at = self._offset + i * self._row.nbytes
-        if hasattr(os, "preadv"):       # into the buffer, no allocation
+        if _PREADV:
             got = os.preadv(self._fd, [self._row], at)
         else:                           # a platform without preadv
             data = os.pread(self._fd, self._row.nbytes, at)

@@ -1,7 +1,6 @@
 """bench/stage1_precision.py's timing workers: one process per CPU kind, each answering a block
 of runs of the precision and thread count asked for, the AVX2-only one seeing no AVX-512."""
 import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -34,18 +33,23 @@ def test_a_worker_times_the_block_it_is_asked_for(isa, tmp_path):
             bench.hide_avx512.build()
         except bench.hide_avx512.Unavailable as e:
             pytest.skip(f"the CPUID shim cannot run here: {e}")
+    from proteus_edge.core.report import cpu_info
+
     model = conv_model(tmp_path / "m.onnx")
-    worker = bench.start_worker(isa, model, model, "off", [8, 8])
+    worker, cpu = bench.start_worker(isa, model, model, "off", [8, 8])
     try:
         first, second = bench.ask(worker, "fp32", 1, 3), bench.ask(worker, "int8", 2, 4)
     finally:
         worker.stdin.close()
         assert worker.wait(timeout=60) == 0
     assert len(first) == 3 and len(second) == 4 and all(t > 0 for t in first + second)
-    cpu = bench.cpu_of(isa)
-    assert ("avx512f" in cpu["flags"]) is False or isa == "native"
-    assert ("avx512f" in cpu["hidden_flags"]) == (isa == "avx2" and "avx512f" in (
-        bench.cpu_of("native")["flags"]))
+    # the worker reports the CPU as it sees it: the AVX2 one without AVX-512
+    here = cpu_info()
+    if isa == "native":
+        assert cpu["flags"] == here["flags"] and cpu["hidden_flags"] == []
+    else:
+        assert "avx512f" not in cpu["flags"]
+        assert ("avx512f" in cpu["hidden_flags"]) == ("avx512f" in here["flags"])
 
 
 def test_auto_adds_the_avx2_kind_only_where_there_is_more_to_hide(monkeypatch):

@@ -2,12 +2,12 @@
 no memory map left in the process, and a bad file refused in one line."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from proteus_edge.core import map_features
 from proteus_edge.core.errors import UserError
 from proteus_edge.core.map_features import FeatureRows
 
@@ -19,7 +19,7 @@ def mapped(path: Path) -> bool:
 @pytest.mark.parametrize("preadv", [True, False])
 def test_rows_are_the_files_rows_and_the_file_is_not_mapped(tmp_path, monkeypatch, preadv):
     if not preadv:                  # a platform without os.preadv reads with os.pread
-        monkeypatch.delattr(os, "preadv", raising=False)
+        monkeypatch.setattr(map_features, "_PREADV", False)
     feats = np.random.default_rng(0).standard_normal((50, 24)).astype(np.float16)
     path = tmp_path / "map_features.npy"
     np.save(path, feats)
